@@ -1,0 +1,5 @@
+"""``python -m fgcloud`` runs the command line."""
+
+from fgcloud.cli.main import main
+
+main()

@@ -1,0 +1,1 @@
+"""The fgcloud command line."""

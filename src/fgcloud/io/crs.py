@@ -1,0 +1,66 @@
+"""The CRS of a file and the one fact most stages need from it: how long a coordinate unit is.
+
+Radii, voxel sizes and densities are given in metres. A file in feet (Autzen) is converted with
+its CRS's unit factor; a file in degrees cannot be, and stages that need metres refuse it; a file
+without a CRS (or with one pyproj rejects) is assumed to be in metres, and says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import laspy
+
+
+@dataclass(frozen=True)
+class CrsInfo:
+    """What fgcloud knows of a file's coordinate reference system."""
+
+    name: str | None
+    epsg: int | None
+    unit: str | None
+    #: metres per horizontal coordinate unit; None for angular units (degrees)
+    metres_per_unit: float | None
+    #: metres per vertical unit (the vertical sub-CRS of a compound CRS, else the horizontal one)
+    z_metres_per_unit: float | None
+    geographic: bool
+    #: why the CRS is unknown: 'none' (no CRS record) or the parser's message
+    problem: str | None = None
+
+    @property
+    def assumed_metres(self) -> bool:
+        return self.name is None
+
+
+UNKNOWN = CrsInfo(None, None, None, 1.0, 1.0, False, "none")
+
+
+def crs_info(header: laspy.LasHeader) -> CrsInfo:
+    """Read the CRS from the header's VLRs (WKT or GeoTIFF keys) with pyproj."""
+    try:
+        crs = header.parse_crs()
+    except Exception as exc:  # pyproj.CRSError and laspy's own parsing errors
+        return CrsInfo(None, None, None, 1.0, 1.0, False, f"unreadable CRS: {type(exc).__name__}")
+    if crs is None:
+        return UNKNOWN
+    horizontal = crs.sub_crs_list[0] if crs.is_compound else crs
+    vertical = crs.sub_crs_list[1] if crs.is_compound and len(crs.sub_crs_list) > 1 else horizontal
+    axis = horizontal.axis_info[0] if horizontal.axis_info else None
+    geographic = bool(horizontal.is_geographic)
+    factor = None if geographic or axis is None else float(axis.unit_conversion_factor)
+    z_axis = vertical.axis_info[-1] if vertical.axis_info else axis
+    z_factor = float(z_axis.unit_conversion_factor) if z_axis is not None and not vertical.is_geographic else factor
+    if geographic and z_axis is not None and z_axis.unit_name == "metre":
+        z_factor = 1.0
+    try:
+        epsg = crs.to_epsg()
+    except Exception:
+        epsg = None
+    return CrsInfo(
+        name=crs.name,
+        epsg=epsg,
+        unit=axis.unit_name if axis is not None else None,
+        metres_per_unit=factor,
+        z_metres_per_unit=z_factor,
+        geographic=geographic,
+    )

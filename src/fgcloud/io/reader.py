@@ -1,0 +1,221 @@
+"""Opening point-cloud files: one interface over LAS, LAZ, COPC and PLY, read in chunks.
+
+``open_cloud(path)`` sniffs the format from the file's first bytes (not its extension), checks the
+header against the file size, and returns a :class:`PointCloud` whose ``chunks()`` iterate over
+laspy point records of bounded size. Every failure, including the Rust panics lazrs raises on some
+old LAZ files (a ``BaseException``, not an ``Exception``), becomes an :class:`InputError` that
+names the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import shutil
+import struct
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from fgcloud.errors import InputError
+from fgcloud.io.crs import CrsInfo, crs_info
+from fgcloud.io.lasheader import RawLasHeader, read_raw_header
+from fgcloud.io.ply import read_ply
+
+STDIO = "-"
+DEFAULT_CHUNK = 1_000_000
+
+
+@contextlib.contextmanager
+def reraise_as_input_error(name: str, what: str = "cannot read") -> Iterator[None]:
+    """Turn any failure of a decoder into an InputError naming the file.
+
+    ``BaseException`` is caught on purpose: lazrs raises ``pyo3_runtime.PanicException``, which
+    derives from it. Interrupts and exits pass through untouched.
+    """
+    try:
+        yield
+    except (KeyboardInterrupt, SystemExit, GeneratorExit, InputError):
+        raise
+    except MemoryError:
+        raise InputError(f"{name}: {what}: out of memory while decoding (corrupt header?)") from None
+    except BaseException as exc:  # noqa: BLE001 - see docstring
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{name}: {what}: {message}") from None
+
+
+@dataclass
+class PointCloud:
+    """One opened input file.
+
+    Attributes
+    ----------
+    name : str
+        What messages call the file (its path, or ``<stdin>``).
+    path : Path
+        Where the bytes are (a temporary copy for stdin).
+    format : str
+        ``las``, ``laz`` or ``ply`` (COPC is read as LAZ).
+    header : laspy.LasHeader
+        The file's header with every VLR/EVLR; a PLY file gets a synthetic LAS 1.4 header.
+    raw : RawLasHeader | None
+        The validated fixed header (LAS/LAZ only).
+    """
+
+    name: str
+    path: Path
+    format: str
+    header: laspy.LasHeader
+    raw: RawLasHeader | None = None
+    _ply_points: laspy.ScaleAwarePointRecord | None = field(default=None, repr=False)
+    _temp: Path | None = field(default=None, repr=False)
+
+    @property
+    def point_count(self) -> int:
+        return int(self.header.point_count)
+
+    @property
+    def crs(self) -> CrsInfo:
+        return crs_info(self.header)
+
+    @property
+    def is_copc(self) -> bool:
+        return any(v.user_id == "copc" for v in self.header.vlrs)
+
+    @property
+    def direct_records(self) -> bool:
+        """True if the file's point records can be read in place (uncompressed, standard layout)."""
+        return (
+            self.format == "las"
+            and self.raw is not None
+            and self.raw.record_length == self.header.point_format.size
+        )
+
+    def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[laspy.ScaleAwarePointRecord]:
+        """Yield the points in file order, ``chunk_size`` at a time."""
+        if chunk_size < 1:
+            raise ValueError("chunk_size must be positive")
+        if self._ply_points is not None:
+            for start in range(0, len(self._ply_points), chunk_size):
+                yield self._ply_points[start : start + chunk_size]
+            return
+        if self.point_count == 0:
+            return
+        with reraise_as_input_error(self.name):
+            reader = laspy.open(self.path)
+        with reader:
+            iterator = reader.chunk_iterator(chunk_size)
+            seen = 0
+            while True:
+                with reraise_as_input_error(self.name, f"corrupt point data after {seen} points"):
+                    chunk = next(iterator, None)
+                if chunk is None or len(chunk) == 0:
+                    break
+                seen += len(chunk)
+                yield chunk
+        if seen != self.point_count:
+            raise InputError(f"{self.name}: truncated: header declares {self.point_count} points, read {seen}")
+
+    def read_records(self, start: int, count: int) -> np.ndarray:
+        """Raw point records ``[start, start+count)`` of an uncompressed file, read in place."""
+        assert self.direct_records and self.raw is not None
+        dtype = self.header.point_format.dtype()
+        with open(self.path, "rb") as f:
+            f.seek(self.raw.offset_to_points + start * dtype.itemsize)
+            return np.fromfile(f, dtype=dtype, count=count)
+
+    def record(self, array: np.ndarray) -> laspy.ScaleAwarePointRecord:
+        """Wrap a raw structured array of this file's point format as a laspy record."""
+        return laspy.ScaleAwarePointRecord(array, self.header.point_format, self.header.scales, self.header.offsets)
+
+    def close(self) -> None:
+        if self._temp is not None:
+            self._temp.unlink(missing_ok=True)
+            self._temp = None
+
+
+def _check_laszip_vlr(header: laspy.LasHeader, name: str) -> None:
+    """Reject LAZ layouts lazrs cannot decode before it panics on them."""
+    for vlr in header.vlrs:
+        if vlr.user_id == "laszip encoded" and vlr.record_id == 22204:
+            data = vlr.record_data_bytes()
+            compressor = struct.unpack_from("<H", data, 0)[0] if len(data) >= 2 else -1
+            if compressor not in (2, 3):
+                raise InputError(
+                    f"{name}: unsupported LAZ: written by an old LASzip without chunks (compressor {compressor}); "
+                    "re-compress it with a current LASzip, PDAL or laspy"
+                )
+
+
+def _sniff(path: Path, name: str) -> str:
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic == b"LASF":
+        return "las"
+    if magic[:3] == b"ply" and (len(magic) < 4 or magic[3:4] in b" \t\r\n"):
+        return "ply"
+    raise InputError(f"{name}: not a LAS, LAZ or PLY file (starts with {magic!r})")
+
+
+def _stdin_to_temp() -> Path:
+    fd, tmp = tempfile.mkstemp(prefix="fgcloud-stdin-", suffix=".las")
+    with os.fdopen(fd, "wb") as out:
+        shutil.copyfileobj(sys.stdin.buffer, out, 1 << 20)
+    return Path(tmp)
+
+
+def open_cloud(source: str | Path) -> PointCloud:
+    """Open and validate one input; ``-`` reads a LAS/LAZ stream from stdin."""
+    temp = None
+    if str(source) == STDIO:
+        temp = path = _stdin_to_temp()
+        name = "<stdin>"
+    else:
+        path = Path(source)
+        name = str(source)
+        if not path.exists():
+            raise InputError(f"{name}: no such file")
+        if path.is_dir():
+            raise InputError(f"{name}: is a directory, not a point-cloud file")
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise InputError(f"{name}: empty file (0 bytes)")
+        kind = _sniff(path, name)
+        if kind == "ply":
+            header, points = read_ply(path)
+            header.point_count = len(points)
+            return PointCloud(name, path, "ply", header, None, points, temp)
+        raw = read_raw_header(path, size)
+        with reraise_as_input_error(name, "cannot read header"):
+            with laspy.open(path) as reader:
+                header = copy.deepcopy(reader.header)
+        fmt = "laz" if raw.compressed else "las"
+        if fmt == "laz":
+            _check_laszip_vlr(header, name)
+        return PointCloud(name, path, fmt, header, raw, None, temp)
+    except BaseException:
+        if temp is not None:
+            temp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def open_clouds(sources: list[str | Path]) -> Iterator[list[PointCloud]]:
+    """Open several inputs at once (all validated before any work starts) and close them after."""
+    if sum(str(s) == STDIO for s in sources) > 1:
+        raise InputError("-: standard input can be given only once")
+    opened: list[PointCloud] = []
+    try:
+        for s in sources:
+            opened.append(open_cloud(s))
+        yield opened
+    finally:
+        for cloud in opened:
+            cloud.close()

@@ -1,0 +1,177 @@
+"""``fgcloud stats``: one streaming pass over a file, memory bounded whatever its size.
+
+Density is points per m² over occupied square cells of 1 m (the convention of the shared data's
+MANIFEST), converted through the CRS units; cells grow when the extent would need more than
+10^8 of them, and the cell used is reported. Exact duplicates (same integer X, Y, Z) are counted
+through hash buckets spilled to disk, so they too need memory proportional to a bucket only.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgcloud.io import PointCloud
+
+ASPRS_CLASSES = {
+    0: "never classified", 1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation",
+    5: "high vegetation", 6: "building", 7: "low point (noise)", 8: "model key point / reserved", 9: "water",
+    10: "rail", 11: "road surface", 12: "overlap / reserved", 13: "wire guard", 14: "wire conductor",
+    15: "transmission tower", 16: "wire connector", 17: "bridge deck", 18: "high noise",
+    64: "IGN: permanent above-ground structure", 65: "IGN: artefact / noise", 66: "IGN: virtual points",
+    67: "IGN: miscellaneous built structures",
+}
+MAX_DENSITY_CELLS = 10**8
+DUPLICATE_BUCKETS = 16
+
+
+def class_name(code: int) -> str:
+    if code in ASPRS_CLASSES:
+        return ASPRS_CLASSES[code]
+    return "reserved" if code < 64 else "user defined"
+
+
+@dataclass
+class _Range:
+    lo: float = math.inf
+    hi: float = -math.inf
+    seen: bool = False
+
+    def update(self, values: np.ndarray) -> None:
+        if values.size == 0:
+            return
+        finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
+        if finite.size:
+            self.lo = min(self.lo, float(finite.min()))
+            self.hi = max(self.hi, float(finite.max()))
+            self.seen = True
+
+    def to_list(self) -> list[float] | None:
+        return [self.lo, self.hi] if self.seen else None
+
+
+class _OccupiedCells:
+    """A bitmap of occupied xy cells over the header's box."""
+
+    def __init__(self, mins: np.ndarray, maxs: np.ndarray, cell_units: float) -> None:
+        extent = np.maximum(maxs[:2] - mins[:2], 0)
+        area_cells = float(np.prod(extent / cell_units + 1))
+        if area_cells > MAX_DENSITY_CELLS:
+            cell_units *= math.sqrt(area_cells / MAX_DENSITY_CELLS)
+        self.cell = cell_units
+        self.x0, self.y0 = float(mins[0]), float(mins[1])
+        self.nx = int(extent[0] // cell_units) + 1
+        self.ny = int(extent[1] // cell_units) + 1
+        self.bits = np.zeros(self.nx * self.ny, dtype=bool)
+
+    def add(self, x: np.ndarray, y: np.ndarray) -> None:
+        ix = np.clip(((x - self.x0) // self.cell).astype(np.int64), 0, self.nx - 1)
+        iy = np.clip(((y - self.y0) // self.cell).astype(np.int64), 0, self.ny - 1)
+        self.bits[ix * self.ny + iy] = True
+
+    @property
+    def occupied(self) -> int:
+        return int(self.bits.sum())
+
+
+class _Duplicates:
+    """Counts points whose integer X/Y/Z repeat an earlier point's, via on-disk hash buckets."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.paths = [workdir / f"dup_{b:02d}.bin" for b in range(DUPLICATE_BUCKETS)]
+        self.files = [open(p, "wb") for p in self.paths]
+
+    def add(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> None:
+        xyz = np.empty((len(X), 3), dtype=np.int32)
+        xyz[:, 0], xyz[:, 1], xyz[:, 2] = X, Y, Z
+        h = (X.astype(np.uint64) * np.uint64(73856093)) ^ (Y.astype(np.uint64) * np.uint64(19349663)) ^ (
+            Z.astype(np.uint64) * np.uint64(83492791)
+        )
+        bucket = (h % np.uint64(DUPLICATE_BUCKETS)).astype(np.int64)
+        for b in range(DUPLICATE_BUCKETS):
+            sel = xyz[bucket == b]
+            if len(sel):
+                self.files[b].write(sel.tobytes())
+
+    def count(self) -> int:
+        for f in self.files:
+            f.close()
+        dup = 0
+        for p in self.paths:
+            rows = np.fromfile(p, dtype=np.int32).reshape(-1, 3)
+            if len(rows):
+                dup += len(rows) - len(np.unique(rows, axis=0))
+            p.unlink()
+        return dup
+
+
+def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int = 1_000_000) -> dict:
+    """Statistics of one file, in one streaming pass. See the module docstring for conventions."""
+    h = cloud.header
+    crs = cloud.crs
+    dims = list(h.point_format.dimension_names)
+    extra = list(h.point_format.extra_dimension_names)
+    has_rgb = "red" in dims
+    classes = np.zeros(256, dtype=np.int64)
+    returns = np.zeros(16, dtype=np.int64)
+    mins = np.full(3, np.inf)
+    maxs = np.full(3, -np.inf)
+    ranges = {name: _Range() for name in ("intensity", "gps_time", "red", "green", "blue") if name in dims}
+    metres = crs.metres_per_unit
+    occupied = _OccupiedCells(np.asarray(h.mins), np.asarray(h.maxs), 1.0 / metres) if metres else None
+    n = 0
+    with tempfile.TemporaryDirectory(prefix="fgcloud-stats-") as tmp:
+        dup = _Duplicates(Path(tmp)) if duplicates else None
+        for chunk in cloud.chunks(chunk_points):
+            n += len(chunk)
+            x, y, z = np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)
+            mins = np.minimum(mins, [x.min(), y.min(), z.min()])
+            maxs = np.maximum(maxs, [x.max(), y.max(), z.max()])
+            classes += np.bincount(np.asarray(chunk.classification, dtype=np.int64), minlength=256)[:256]
+            returns += np.bincount(np.asarray(chunk.return_number, dtype=np.int64), minlength=16)[:16]
+            for name, r in ranges.items():
+                r.update(np.asarray(chunk[name]))
+            if occupied is not None:
+                occupied.add(x, y)
+            if dup is not None:
+                dup.add(np.asarray(chunk.X), np.asarray(chunk.Y), np.asarray(chunk.Z))
+        n_dup = dup.count() if dup is not None else None
+    density = None
+    density_cell_m = None
+    if occupied is not None and n:
+        density_cell_m = occupied.cell * metres
+        density = n / (occupied.occupied * density_cell_m**2)
+    return {
+        "file": cloud.name,
+        "format": cloud.format + (" (COPC)" if cloud.is_copc else ""),
+        "version": str(h.version),
+        "point_format": h.point_format.id,
+        "points": n,
+        "header_points": cloud.point_count,
+        "bounds": {"min": mins.tolist() if n else None, "max": maxs.tolist() if n else None},
+        "scales": [float(s) for s in h.scales],
+        "offsets": [float(o) for o in h.offsets],
+        "crs": {
+            "name": crs.name,
+            "epsg": crs.epsg,
+            "unit": crs.unit,
+            "metres_per_unit": crs.metres_per_unit,
+            "problem": crs.problem,
+        },
+        "density": density,
+        "density_cell_m": density_cell_m,
+        "density_note": None if density is not None else ("no points" if not n else "coordinates in degrees"),
+        "classes": {str(c): int(v) for c, v in enumerate(classes) if v},
+        "class_names": {str(c): class_name(c) for c, v in enumerate(classes) if v},
+        "returns": {str(r): int(v) for r, v in enumerate(returns) if v},
+        "ranges": {name: r.to_list() for name, r in ranges.items()},
+        "has_rgb": has_rgb,
+        "extra_dims": extra,
+        "vlrs": len(h.vlrs),
+        "evlrs": len(h.evlrs or []),
+        "duplicates": n_dup,
+    }

@@ -1,0 +1,343 @@
+"""Out-of-core tiling: inputs decoded once, cut into tiles with halos, spilled to disk.
+
+``TiledCloud.build`` makes two streaming passes with memory bounded by the chunk size:
+
+1. decode every input once (LAZ/PLY records go to an uncompressed record cache, LAS is read in
+   place), convert coordinates to metres and count points in a 2D grid histogram;
+2. plan tiles of at most ``tile_points`` points on the histogram, then read the records again and
+   append each point to its tile's *core* file and to the *halo* file of every other tile whose
+   rectangle lies within ``halo`` metres (in xy, so every point within a 3D distance ``halo``).
+
+Tiles are described by :class:`Tile`, a small picklable record with file paths: a tile job is a
+plain function of a ``Tile``, so joblib workers (or another engine) can run it. Within a tile,
+core and halo points keep their global input order, so results never depend on the chunk size.
+Points carry their global index (inputs concatenated in the order given), which maps results
+back to the original order.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from fgcloud.errors import OptionError
+from fgcloud.io.reader import PointCloud
+from fgcloud.tiling.plan import Grid, TileRect, split_tiles
+
+DEFAULT_TILE_POINTS = 500_000
+DEFAULT_CHUNK_POINTS = 500_000
+
+#: What a tile job sees of each point: metric coordinates relative to the cloud origin, the
+#: attributes the stages use, and the point's global index.
+BLOCK_DTYPE = np.dtype(
+    [
+        ("x", "<f8"),
+        ("y", "<f8"),
+        ("z", "<f8"),
+        ("intensity", "<u2"),
+        ("return_number", "u1"),
+        ("number_of_returns", "u1"),
+        ("classification", "u1"),
+        ("red", "<u2"),
+        ("green", "<u2"),
+        ("blue", "<u2"),
+        ("index", "<i8"),
+    ]
+)
+
+#: Widening of the halo test (metres) that absorbs rounding of points onto cell borders.
+HALO_SLACK = 1e-6
+
+Progress = Callable[[str, int], None]
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One tile: its core rectangle (metres, relative to the cloud origin) and its spill files."""
+
+    id: int
+    bounds: tuple[float, float, float, float]
+    core_path: str
+    halo_path: str
+    n_core: int
+    n_halo: int
+
+    def load(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tile's core and halo points, each a BLOCK_DTYPE array in global input order."""
+        return _read_block(self.core_path, self.n_core), _read_block(self.halo_path, self.n_halo)
+
+
+def _read_block(path: str, n: int) -> np.ndarray:
+    if n == 0:
+        return np.empty(0, dtype=BLOCK_DTYPE)
+    return np.fromfile(path, dtype=BLOCK_DTYPE, count=n)
+
+
+class RecordStore:
+    """The raw point records of one input, readable by range: in place for LAS, cached otherwise."""
+
+    def __init__(self, cloud: PointCloud, cache_path: Path | None) -> None:
+        self.cloud = cloud
+        self.cache_path = cache_path
+        self.dtype = cloud.header.point_format.dtype()
+
+    def read(self, start: int, count: int) -> laspy.ScaleAwarePointRecord:
+        if self.cache_path is None:
+            array = self.cloud.read_records(start, count)
+        else:
+            with open(self.cache_path, "rb") as f:
+                f.seek(start * self.dtype.itemsize)
+                array = np.fromfile(f, dtype=self.dtype, count=count)
+        return self.cloud.record(array)
+
+    def chunks(self, chunk: int) -> Iterator[tuple[int, laspy.ScaleAwarePointRecord]]:
+        """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time."""
+        for start in range(0, self.cloud.point_count, chunk):
+            yield start, self.read(start, min(chunk, self.cloud.point_count - start))
+
+
+def metric_factors(cloud: PointCloud) -> tuple[float, float]:
+    """(xy, z) metres per coordinate unit; refuses angular coordinates."""
+    crs = cloud.crs
+    if crs.geographic or crs.metres_per_unit is None:
+        raise OptionError(
+            f"{cloud.name}: coordinates are in degrees ({crs.name}); radii and tiles need a projected CRS in "
+            "metres or feet: reproject the file first (e.g. pdal translate with filters.reprojection)"
+        )
+    return crs.metres_per_unit, crs.z_metres_per_unit or crs.metres_per_unit
+
+
+def to_block(points: laspy.ScaleAwarePointRecord, factors: tuple[float, float], origin: np.ndarray,
+             first_index: int) -> np.ndarray:
+    """Convert laspy records to BLOCK_DTYPE (metres relative to ``origin``). Shape (n,)."""
+    out = np.empty(len(points), dtype=BLOCK_DTYPE)
+    out["x"] = np.asarray(points.x) * factors[0] - origin[0]
+    out["y"] = np.asarray(points.y) * factors[0] - origin[1]
+    out["z"] = np.asarray(points.z) * factors[1] - origin[2]
+    names = set(points.point_format.dimension_names)
+    for name in ("intensity", "return_number", "number_of_returns", "classification", "red", "green", "blue"):
+        out[name] = np.asarray(points[name]) if name in names else 0
+    out["index"] = np.arange(first_index, first_index + len(points), dtype=np.int64)
+    return out
+
+
+class TiledCloud:
+    """One or more adjacent inputs, treated as one cloud, cut into tiles on disk.
+
+    Attributes
+    ----------
+    clouds : the inputs, in order; global index ``i`` of input ``k`` is ``offsets[k] + i``.
+    stores : their raw records (for writing outputs in the original order).
+    tiles : list[Tile]
+    grid : the histogram grid (metres, relative to ``origin``).
+    origin : (3,) float64, metres; subtracted from all block coordinates.
+    halo : the halo width in metres.
+    """
+
+    def __init__(self, clouds: Sequence[PointCloud], workdir: Path) -> None:
+        self.clouds = list(clouds)
+        self.workdir = Path(workdir)
+        self.offsets = np.concatenate([[0], np.cumsum([c.point_count for c in self.clouds])]).astype(np.int64)
+        self.factors = [metric_factors(c) for c in self.clouds]
+        self.stores: list[RecordStore] = []
+        self.tiles: list[Tile] = []
+        self.halo = 0.0
+        self.tile_points = DEFAULT_TILE_POINTS
+        mins = np.min([np.asarray(c.header.mins) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
+        maxs = np.max([np.asarray(c.header.maxs) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
+        self.origin = np.floor(mins)
+        self.grid = Grid.covering(mins - self.origin, maxs - self.origin)
+        self.histogram = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.offsets[-1])
+
+    @classmethod
+    def build(
+        cls,
+        clouds: Sequence[PointCloud],
+        workdir: Path,
+        *,
+        tile_points: int = DEFAULT_TILE_POINTS,
+        halo: float = 0.0,
+        chunk_points: int = DEFAULT_CHUNK_POINTS,
+        progress: Progress | None = None,
+    ) -> TiledCloud:
+        """Decode, plan and spill ``clouds`` into tiles of at most ``tile_points`` core points."""
+        tiled = cls(clouds, workdir)
+        tiled.decode(chunk_points, progress)
+        tiled.spill(tile_points, halo, chunk_points, progress)
+        return tiled
+
+    def decode(self, chunk_points: int = DEFAULT_CHUNK_POINTS, progress: Progress | None = None) -> None:
+        """Pass 1: read every input once, fill the histogram and the record caches."""
+        self._decode(chunk_points, progress)
+
+    def spill(self, tile_points: int = DEFAULT_TILE_POINTS, halo: float = 0.0,
+              chunk_points: int = DEFAULT_CHUNK_POINTS, progress: Progress | None = None) -> None:
+        """Pass 2: plan tiles on the histogram and write every point to its core and halo files."""
+        if tile_points < 1:
+            raise OptionError(f"--tile-points must be at least 1 (got {tile_points})")
+        if halo < 0 or not np.isfinite(halo):
+            raise OptionError(f"halo width must be a finite number >= 0 (got {halo})")
+        self.halo = float(halo)
+        self.tile_points = int(tile_points)
+        self._spill(split_tiles(self.histogram, tile_points), chunk_points, progress)
+
+    def surface_density(self) -> float:
+        """Points per m² over the occupied part of the cloud, from the histogram.
+
+        Cells are merged (2x2, 4x4, ...) until the median occupied block holds at least 16
+        points, so sparse clouds are not overestimated by cells smaller than their spacing.
+        Deterministic: depends on the inputs only, never on the tiling.
+        """
+        hist = self.histogram
+        if hist.sum() == 0:
+            return 0.0
+        f = 1
+        while True:
+            nx, ny = -(-hist.shape[0] // f), -(-hist.shape[1] // f)
+            padded = np.zeros((nx * f, ny * f), dtype=np.int64)
+            padded[: hist.shape[0], : hist.shape[1]] = hist
+            blocks = padded.reshape(nx, f, ny, f).sum(axis=(1, 3)).ravel()
+            occupied = np.sort(blocks[blocks > 0])
+            # point-weighted median: the block holding the median point
+            median = occupied[np.searchsorted(np.cumsum(occupied), occupied.sum() / 2)]
+            if median >= 16 or (nx == 1 and ny == 1):
+                return float(median) / (f * self.grid.cell) ** 2
+            f *= 2
+
+    # -- pass 1 -------------------------------------------------------------------------------
+    def _decode(self, chunk_points: int, progress: Progress | None) -> None:
+        for k, cloud in enumerate(self.clouds):
+            cache = None if cloud.direct_records else self.workdir / f"records_{k:03d}.bin"
+            out = open(cache, "wb") if cache is not None else None
+            try:
+                if cache is None:
+                    store = RecordStore(cloud, None)
+                    source = (rec for _, rec in store.chunks(chunk_points))
+                else:
+                    source = cloud.chunks(chunk_points)
+                for rec in source:
+                    if out is not None:
+                        out.write(rec.array.tobytes())
+                    block = to_block(rec, self.factors[k], self.origin, 0)
+                    ix, iy = self.grid.cells(block["x"], block["y"])
+                    self.histogram += np.bincount(
+                        ix * self.grid.ny + iy, minlength=self.grid.nx * self.grid.ny
+                    ).reshape(self.grid.nx, self.grid.ny)
+                    if progress:
+                        progress("read", len(rec))
+            finally:
+                if out is not None:
+                    out.close()
+            self.stores.append(RecordStore(cloud, cache))
+
+    # -- pass 2 -------------------------------------------------------------------------------
+    def _spill(self, rects: list[TileRect], chunk_points: int, progress: Progress | None) -> None:
+        grid = self.grid
+        n_tiles = len(rects)
+        cell_tile = np.full((grid.nx, grid.ny), -1, dtype=np.int64)
+        bounds = np.array([r.bounds(grid) for r in rects], dtype=np.float64).reshape(-1, 4)
+        for t, r in enumerate(rects):
+            cell_tile[r.i0 : r.i1, r.j0 : r.j1] = t
+        ptr, cand = self._halo_candidates(rects)
+        core_n = np.zeros(n_tiles, dtype=np.int64)
+        halo_n = np.zeros(n_tiles, dtype=np.int64)
+        paths = [(self.workdir / f"tile_{t:06d}.core", self.workdir / f"tile_{t:06d}.halo") for t in range(n_tiles)]
+        for p_core, p_halo in paths:
+            p_core.touch()
+            p_halo.touch()
+        for k, store in enumerate(self.stores):
+            for start, rec in store.chunks(chunk_points):
+                block = to_block(rec, self.factors[k], self.origin, int(self.offsets[k]) + start)
+                ix, iy = grid.cells(block["x"], block["y"])
+                tile_of = cell_tile[ix, iy]
+                _append_grouped(block, tile_of, [p for p, _ in paths], core_n)
+                if self.halo > 0 and len(cand):
+                    cell = ix * grid.ny + iy
+                    counts = ptr[cell + 1] - ptr[cell]
+                    point = np.repeat(np.arange(len(block)), counts)
+                    first = np.repeat(ptr[cell] - np.cumsum(counts) + counts, counts)
+                    t = cand[np.arange(len(point)) + first]
+                    h = self.halo + HALO_SLACK
+                    x, y = block["x"][point], block["y"][point]
+                    b = bounds[t]
+                    inside = (
+                        (t != tile_of[point])
+                        & (x >= b[:, 0] - h) & (x < b[:, 1] + h)
+                        & (y >= b[:, 2] - h) & (y < b[:, 3] + h)
+                    )
+                    _append_grouped(block[point[inside]], t[inside], [p for _, p in paths], halo_n)
+                if progress:
+                    progress("tile", len(rec))
+        self.tiles = [
+            Tile(t, tuple(bounds[t]), str(paths[t][0]), str(paths[t][1]), int(core_n[t]), int(halo_n[t]))
+            for t in range(n_tiles)
+        ]
+
+    def _halo_candidates(self, rects: list[TileRect]) -> tuple[np.ndarray, np.ndarray]:
+        """CSR map: cell -> tiles whose halo-widened rectangle touches the cell."""
+        grid = self.grid
+        # a point at exactly `halo` past the last core cell lies in the cell after the ring's last
+        # full cell, hence floor(...) + 1 cells
+        reach = int(np.floor((self.halo + HALO_SLACK) / grid.cell)) + 1 if self.halo > 0 else 0
+        pairs_cell, pairs_tile = [], []
+        for t, r in enumerate(rects):
+            i0, i1 = max(r.i0 - reach, 0), min(r.i1 + reach, grid.nx)
+            j0, j1 = max(r.j0 - reach, 0), min(r.j1 + reach, grid.ny)
+            ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+            inner = (ii >= r.i0) & (ii < r.i1) & (jj >= r.j0) & (jj < r.j1)
+            ring = ~inner
+            pairs_cell.append((ii[ring] * grid.ny + jj[ring]).ravel())
+            pairs_tile.append(np.full(int(ring.sum()), t, dtype=np.int64))
+        if not pairs_cell:
+            return np.zeros(grid.nx * grid.ny + 1, dtype=np.int64), np.empty(0, dtype=np.int64)
+        cells = np.concatenate(pairs_cell)
+        tiles = np.concatenate(pairs_tile)
+        order = np.argsort(cells, kind="stable")
+        ptr = np.zeros(grid.nx * grid.ny + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cells, minlength=grid.nx * grid.ny), out=ptr[1:])
+        return ptr, tiles[order]
+
+    def cleanup(self) -> None:
+        """Remove the spill and cache files."""
+        for tile in self.tiles:
+            for p in (tile.core_path, tile.halo_path):
+                Path(p).unlink(missing_ok=True)
+        for store in self.stores:
+            if store.cache_path is not None:
+                store.cache_path.unlink(missing_ok=True)
+
+
+def _f3(factors: tuple[float, float]) -> np.ndarray:
+    return np.array([factors[0], factors[0], factors[1]])
+
+
+def _append_grouped(block: np.ndarray, tile: np.ndarray, paths: list[Path], counts: np.ndarray) -> None:
+    """Append each point of ``block`` to the file of its tile, keeping their order."""
+    if len(block) == 0:
+        return
+    order = np.argsort(tile, kind="stable")
+    tile_sorted = tile[order]
+    starts = np.flatnonzero(np.r_[True, tile_sorted[1:] != tile_sorted[:-1]])
+    ends = np.r_[starts[1:], len(order)]
+    for s, e in zip(starts, ends, strict=True):
+        t = int(tile_sorted[s])
+        with open(paths[t], "ab") as f:
+            f.write(block[order[s:e]].tobytes())
+        counts[t] += e - s
+    return
+
+
+def workdir_for(base: str | os.PathLike[str] | None) -> Path:
+    """A fresh temporary folder for spill files (under ``base`` or the system temp folder)."""
+    import tempfile
+
+    return Path(tempfile.mkdtemp(prefix="fgcloud-", dir=base))

@@ -1,0 +1,132 @@
+"""The command line: exit codes, one-line errors, no partial output, stdout pipelines."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import laspy
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from tests.conftest import FIXTURES, SHARED, shared, shared_files
+
+runner = CliRunner()
+FIXTURE = FIXTURES / "test_noepsg_043500_629205_IGN69.laz"
+BAD_SHARED = [p for p in shared_files("bad/**/*") if p.is_file()]
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_stats_json_agrees_with_laspy():
+    res = invoke("stats", "--json", FIXTURE, FIXTURES / "warsaw_small.las")
+    assert res.exit_code == 0, res.output
+    docs = json.loads(res.stdout)
+    for doc, path in zip(docs, [FIXTURE, FIXTURES / "warsaw_small.las"], strict=True):
+        las = laspy.read(path)
+        assert doc["points"] == len(las.points)
+        codes, counts = np.unique(np.asarray(las.classification), return_counts=True)
+        assert doc["classes"] == {str(c): int(n) for c, n in zip(codes, counts, strict=True)}
+        assert {"points", "bounds", "classes", "crs", "density"} <= set(doc)
+
+
+@pytest.mark.parametrize("path", shared_files("**/*.la[sz]"), ids=lambda p: str(p.relative_to(SHARED)))
+def test_stats_on_every_shared_file(path):
+    res = invoke("stats", "--json", "--no-duplicates", path)
+    if res.exit_code == 0:
+        doc = json.loads(res.stdout)[0]
+        las = laspy.read(path)
+        assert doc["points"] == len(las.points)
+        codes, counts = np.unique(np.asarray(las.classification), return_counts=True)
+        assert doc["classes"] == {str(c): int(n) for c, n in zip(codes, counts, strict=True)}
+    else:
+        assert res.exit_code == 2 and "bad/" in str(path)
+        assert str(path) in res.stderr and "Traceback" not in res.output
+
+
+def test_stats_density_and_duplicates_match_manifest():
+    path = shared("als/ign/tiles_770500_6277500/test_data_77050_627755_LA93_IGN69.laz")
+    doc = json.loads(invoke("stats", "--json", path).stdout)[0]
+    assert doc["duplicates"] == 3  # MANIFEST: dup 3
+    assert doc["density"] == pytest.approx(34.88, abs=0.01)
+    feet = json.loads(invoke("stats", "--json", shared("als/pdal/autzen_class.las")).stdout)[0]
+    assert feet["density"] == pytest.approx(3.25, abs=0.01)  # converted from feet
+
+
+@pytest.mark.parametrize("path", BAD_SHARED + [FIXTURES / "garbage_nVariableLength.las",
+                                               FIXTURES / "simple-laszip-compressor-version-1.2r0.laz"],
+                         ids=lambda p: p.name)
+def test_bad_input_filter_exit_2_and_no_output(tmp_path, path):
+    out = tmp_path / "out.laz"
+    res = invoke("filter", path, "-o", out, "-q")
+    if res.exit_code == 0:
+        assert out.exists()  # readable edge cases give a correct result
+        from fgcloud.io import open_cloud
+
+        assert len(laspy.read(out).points) <= open_cloud(path).point_count
+    else:
+        assert res.exit_code == 2, res.output
+        lines = [line for line in res.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and str(path) in lines[0] or "degrees" in lines[0]
+        assert "Traceback" not in res.output
+        assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_filter_refuses_existing_output_and_input(tmp_path):
+    out = tmp_path / "o.laz"
+    out.write_bytes(b"precious")
+    res = invoke("filter", FIXTURE, "-o", out)
+    assert res.exit_code == 2 and "--force" in res.stderr
+    assert out.read_bytes() == b"precious"
+    copy = tmp_path / "in.laz"
+    copy.write_bytes(FIXTURE.read_bytes())
+    res = invoke("filter", copy, "-o", copy, "--force")
+    assert res.exit_code == 2 and "overwrite an input" in res.stderr
+    assert invoke("filter", FIXTURE, "-o", out, "--force", "-q").exit_code == 0
+
+
+def test_filter_options_and_report(tmp_path):
+    out, rej, rep = tmp_path / "o.las", tmp_path / "r.laz", tmp_path / "rep.json"
+    res = invoke("filter", FIXTURE, "-o", out, "--rejected", rej, "--radius", "1.5", "--min-neighbors", "1",
+                 "--sigma", "2.5", "--k", "12", "--upper-only", "--report", rep, "-j", "2", "--tile-points", "5001",
+                 "--density-dim", "n_r", "-q")
+    assert res.exit_code == 0, res.output
+    report = json.loads(rep.read_text())
+    assert report["config"] == {"radius": 1.5, "min_neighbors": 1, "sigma": 2.5, "k": 12, "two_sided": False,
+                                "statistic": "point"}
+    assert report["kept"] + report["rejected"] == report["points_in"] == 17_845
+    assert len(laspy.read(out).points) == report["kept"]
+    assert len(laspy.read(rej).points) == report["rejected"]
+    assert "n_r" in laspy.read(out).point_format.extra_dimension_names
+    assert laspy.read(out).header.version == laspy.read(FIXTURE).header.version
+
+
+def test_filter_bad_option_values(tmp_path):
+    for args, text in [(["--radius", "abc"], "--radius"), (["--noise-class", "3"], "noise-class"),
+                       (["--jobs", "0"], "--jobs"), (["--tile-points", "0"], "--tile-points")]:
+        res = invoke("filter", FIXTURE, "-o", tmp_path / "o.laz", *args)
+        assert res.exit_code == 2 and text in res.stderr, (args, res.output)
+        assert not (tmp_path / "o.laz").exists()
+
+
+def test_unbuilt_commands_fail_honestly():
+    for cmd in ("segment", "train", "evaluate"):
+        res = invoke(cmd)
+        assert res.exit_code == 2 and "not implemented" in res.stderr
+
+
+def test_stdin_stdout_pipeline(tmp_path):
+    """fgcloud filter - -o - | fgcloud stats --json -  (real processes, real pipes)."""
+    exe = [sys.executable, "-m", "fgcloud"]
+    with open(FIXTURE, "rb") as src:
+        first = subprocess.run(exe + ["filter", "-", "-o", "-", "-q"], stdin=src, capture_output=True, check=True)
+    assert first.stdout[:4] == b"LASF"
+    second = subprocess.run(exe + ["stats", "--json", "-"], input=first.stdout, capture_output=True, check=True)
+    doc = json.loads(second.stdout)[0]
+    assert 0 < doc["points"] <= 17_845
+    assert first.stderr == b""

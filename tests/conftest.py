@@ -1,0 +1,43 @@
+"""Shared fixtures: the repo's own small real files, and ../shared/data when it is present."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = REPO / "tests" / "data"
+SAMPLE = REPO / "data" / "test_data_77055_627760_LA93_IGN69.laz"
+SHARED = REPO.parent / "shared" / "data"
+NO_SHARED = "../shared/data is absent (it sits beside the checkout on the dev machines and in CI)"
+
+
+def shared(rel: str) -> Path:
+    """A path in ../shared/data, skipping the test (with the reason) when the data is absent."""
+    path = SHARED / rel
+    if not path.exists():
+        pytest.skip(f"{NO_SHARED}: needs {rel}")
+    return path
+
+
+def shared_files(pattern: str) -> list[Path]:
+    """Files under ../shared/data matching ``pattern`` (empty if the data is absent)."""
+    return sorted(SHARED.glob(pattern)) if SHARED.exists() else []
+
+
+@pytest.fixture
+def sample() -> Path:
+    return SAMPLE
+
+
+@pytest.fixture
+def fixtures() -> Path:
+    return FIXTURES
+
+
+def read_xyz(path: Path) -> np.ndarray:
+    las = laspy.read(path)
+    return np.stack([las.x, las.y, las.z], axis=1)
