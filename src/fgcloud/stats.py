@@ -104,7 +104,11 @@ class _Duplicates:
         for p in self.paths:
             rows = np.fromfile(p, dtype=np.int32).reshape(-1, 3)
             if len(rows):
-                dup += len(rows) - len(np.unique(rows, axis=0))
+                # two sort keys (X|Y packed in 64 bits, Z) are much faster than np.unique(axis=0)
+                xy = (rows[:, 0].astype(np.int64) << 32) | (rows[:, 1].astype(np.int64) & 0xFFFFFFFF)
+                order = np.lexsort((rows[:, 2], xy))
+                xy, z = xy[order], rows[order, 2]
+                dup += int(((xy[1:] == xy[:-1]) & (z[1:] == z[:-1])).sum())
             p.unlink()
         return dup
 

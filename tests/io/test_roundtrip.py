@@ -131,3 +131,12 @@ def test_round_trip_shared_edge_cases(tmp_path, rel):
         assert a.points.array.tobytes() == b.points.array.tobytes()
         assert extra_dims(a.header) == extra_dims(b.header)
         assert vlr_set(a.header) == vlr_set(b.header)
+
+
+def test_output_gets_normal_file_mode(tmp_path):
+    import os
+
+    copy_file(FIXTURES / "warsaw_small.las", tmp_path / "o.las", "las")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "o.las").stat().st_mode & 0o777 == 0o666 & ~mask

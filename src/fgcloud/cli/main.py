@@ -211,15 +211,16 @@ def evaluate() -> None:
 
 def main() -> None:
     """Console entry point."""
-    import click
-
     os.environ["RUST_BACKTRACE"] = "0"  # a lazrs panic must not print a Rust backtrace
     try:
         code = app(standalone_mode=False)
-    except click.ClickException as exc:
-        exc.show(file=sys.stderr)
-        sys.exit(exc.exit_code)
-    except (KeyboardInterrupt, click.Abort):
+    except (KeyboardInterrupt, typer.Abort):
         say("fgcloud: interrupted; no output was written")
         sys.exit(130)
+    except Exception as exc:
+        # usage errors (typer vendors click, so match on the interface, not the class)
+        if hasattr(exc, "show") and isinstance(getattr(exc, "exit_code", None), int):
+            exc.show(file=sys.stderr)
+            sys.exit(exc.exit_code)
+        raise
     sys.exit(code if isinstance(code, int) else 0)

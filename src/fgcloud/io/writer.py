@@ -128,6 +128,12 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud], force: bool) 
         raise OutputError(f"{target}: folder {path.parent} does not exist")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 class OutputSet:
     """Several outputs written together and committed together.
 
@@ -143,6 +149,7 @@ class OutputSet:
     def open(self, target: str | Path, header: laspy.LasHeader, fmt: str) -> PointSink:
         folder = None if str(target) == STDIO else Path(target).resolve().parent
         fd, tmp_name = tempfile.mkstemp(prefix=".fgcloud-", suffix=".part", dir=folder)
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600 files; outputs get the usual mode
         dest = os.fdopen(fd, "w+b")
         tmp = Path(tmp_name)
         try:
