@@ -130,3 +130,19 @@ def test_stdin_stdout_pipeline(tmp_path):
     doc = json.loads(second.stdout)[0]
     assert 0 < doc["points"] <= 17_845
     assert first.stderr == b""
+
+
+def test_sample_cli(tmp_path):
+    out, rep = tmp_path / "s.laz", tmp_path / "s.json"
+    res = invoke("sample", FIXTURE, "-o", out, "--method", "ids", "--ratio", "0.2", "--seed", "3", "--report", rep,
+                 "--tile-points", "3001", "-q")
+    assert res.exit_code == 0, res.output
+    report = json.loads(rep.read_text())
+    assert report["kept"] == len(laspy.read(out).points) == round(17_845 * 0.2)
+    assert report["tile_independent"] is True
+    res = invoke("sample", FIXTURE, "-o", tmp_path / "v.las", "--method", "voxel", "--voxel-size", "2", "-q")
+    assert res.exit_code == 0 and 0 < len(laspy.read(tmp_path / "v.las").points) < 17_845
+    res = invoke("sample", FIXTURE, "-o", tmp_path / "x.laz", "--method", "voxel", "--ratio", "0.5")
+    assert res.exit_code == 2 and "--voxel-size" in res.stderr and not (tmp_path / "x.laz").exists()
+    res = invoke("sample", FIXTURE, "-o", tmp_path / "x.laz", "--method", "bogus", "--ratio", "0.5")
+    assert res.exit_code == 2 and "ids" in res.output

@@ -183,6 +183,103 @@ def filter_cmd(
         )
 
 
+# -- sample -----------------------------------------------------------------------------------
+class Method(str, Enum):
+    ids = "ids"
+    random = "random"
+    voxel = "voxel"
+    fps = "fps"
+
+
+class VoxelMode(str, Enum):
+    nearest = "nearest"
+    first = "first"
+
+
+@app.command()
+@cli_errors
+def sample(
+    inputs: Inputs,
+    output: Output,
+    method: Annotated[Method, typer.Option("--method", help="ids (inverse density), random, voxel or fps.")] = Method.ids,
+    ratio: Annotated[Optional[float], typer.Option("--ratio", help="Keep this fraction of the points.")] = None,
+    count: Annotated[Optional[int], typer.Option("--count", help="Keep exactly this many points.")] = None,
+    voxel_size: Annotated[Optional[float], typer.Option("--voxel-size", help="Voxel side in metres (voxel).")] = None,
+    voxel_mode: Annotated[VoxelMode, typer.Option("--voxel-mode", help="Point kept per voxel: nearest the centre, or first in file order.")] = VoxelMode.nearest,
+    radius: Annotated[Optional[float], typer.Option("--radius", "-r", help="IDS density radius in metres (default: 2 mean spacings).")] = None,
+    k: Annotated[int, typer.Option("--k", help="IDS: cap on the neighbour count.")] = 16,
+    density_dim: Annotated[Optional[str], typer.Option("--density-dim", help="IDS: take N^r from this extra dimension (from filter --density-dim).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed for ids/random (same seed, same output).")] = 0,
+    jobs: Jobs = 1,
+    tile_points: TilePoints = 500_000,
+    report: ReportOpt = None,
+    force: Force = False,
+    tmp_dir: TmpDir = None,
+    quiet: Quiet = False,
+) -> None:
+    """Down-sample: inverse-density (the paper's IDS), random, voxel or farthest-point sampling."""
+    from fgcloud.io import open_clouds
+    from fgcloud.sampling import SampleConfig, run_sample
+
+    cfg = SampleConfig(method=method.value, count=count, ratio=ratio, voxel_size=voxel_size, radius=radius, k=k,
+                       seed=seed, voxel_mode=voxel_mode.value, density_dim=density_dim)
+    with open_clouds(inputs) as clouds:
+        total = sum(c.point_count for c in clouds)
+        with stage_progress(total, quiet) as progress:
+            rep = run_sample(clouds, output, cfg, jobs=jobs, tile_points=tile_points, force=force, tmp_dir=tmp_dir,
+                             progress=progress)
+    summary = {"points_in": rep.points_in, "kept": rep.kept, "config": rep.config, "radius": rep.radius,
+               "density_source": rep.density_source, "tiles": rep.tiles, "tile_independent": rep.tile_independent,
+               "jobs": jobs, "tile_points": tile_points, "timings_s": rep.timings, "inputs": inputs,
+               "outputs": rep.outputs}
+    _write_report(report, summary)
+    if not quiet:
+        say(f"fgcloud sample: {method.value}: kept {rep.kept} of {rep.points_in} points"
+            + (f" (IDS density: {rep.density_source})" if rep.density_source else ""))
+
+
+# -- benchmark --------------------------------------------------------------------------------
+class BenchStage(str, Enum):
+    filter = "filter"
+    sample = "sample"
+
+
+@app.command()
+@cli_errors
+def benchmark(
+    stage: Annotated[BenchStage, typer.Option("--stage", help="Stage to time.")] = BenchStage.filter,
+    inputs: Annotated[Optional[list[Path]], typer.Option("--input", help="Input file(s); default: BCTS tiles or the sample.")] = None,
+    points: Annotated[Optional[list[int]], typer.Option("--points", help="Sizes to time (replicating the input); repeatable.")] = None,
+    repeat: Annotated[int, typer.Option("--repeat", help="Runs per figure (the median is reported).")] = 3,
+    peer: Annotated[bool, typer.Option("--peer/--no-peer", help="Time Open3D on the same points when installed.")] = True,
+    end_to_end: Annotated[bool, typer.Option("--end-to-end", help="Also time the whole command on a LAZ file.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="sample: write a log-log PNG of time and memory.")] = None,
+) -> None:
+    """Time a stage on real data, beside a peer in the same run; seconds per 10^6 points and ratios."""
+    from fgcloud.bench.common import default_inputs
+
+    paths = list(inputs) if inputs else default_inputs()
+    for p in paths:
+        if not p.exists():
+            raise OptionError(f"--input {p}: no such file")
+    sizes = list(points) if points else [100_000, 1_000_000]
+    if stage is BenchStage.filter:
+        from fgcloud.bench import filter as bench
+
+        result = bench.run(paths, sizes, repeat=repeat, peer=peer, end_to_end=end_to_end)
+    else:
+        from fgcloud.bench import sample as bench_sample
+
+        result = bench_sample.run(paths, sizes, repeat=repeat, peer=peer, plot=str(plot) if plot else None)
+    if as_json:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+    else:
+        from fgcloud.cli.render import render_benchmark
+
+        render_benchmark(result)
+
+
 # -- commands not built yet -------------------------------------------------------------------
 def _not_built(name: str, issue: str) -> None:
     raise FgcloudError(f"'fgcloud {name}' is not implemented yet ({issue}); nothing was done")

@@ -52,3 +52,28 @@ def render_stats(r: dict) -> None:
     for code, n in r["classes"].items():
         c.add_row(code, r["class_names"][code], f"{n:,}", f"{100 * n / max(r['points'], 1):.2f}%")
     out.print(c)
+
+
+def render_benchmark(result: dict) -> None:
+    """A benchmark result as a table: one row per size, seconds and s/10^6 per method, ratios."""
+    rows = result["rows"]
+    if result["stage"] == "sample":
+        t = Table(title=f"benchmark: sample ({result['rounds']} rounds of /{result['factor']})", title_justify="left")
+        for col in ("method", "points", "seconds", "s per 1e6", "peak MiB"):
+            t.add_column(col, justify="right")
+        for r in rows:
+            t.add_row(r["method"], f"{r['points']:,}", f"{r['seconds']:.4f}", f"{r['s_per_1e6']:.3f}",
+                      f"{r['peak_mb_above_data']:.1f}")
+        out.print(t)
+        return
+    keys = [k for k in rows[0] if k.endswith("_s_per_1e6")] if rows else []
+    t = Table(title=f"benchmark: {result['stage']}", title_justify="left")
+    t.add_column("points", justify="right")
+    for k in keys:
+        t.add_column(k.replace("_s_per_1e6", " s/1e6"), justify="right")
+    ratio_keys = [k for k in (rows[0] if rows else {}) if k.startswith("speedup")]
+    for k in ratio_keys:
+        t.add_column(k.replace("_", " "), justify="right")
+    for r in rows:
+        t.add_row(f"{r['points']:,}", *[f"{r[k]:.3f}" for k in keys], *[f"{r[k]:.2f}x" for k in ratio_keys])
+    out.print(t)

@@ -89,14 +89,17 @@ def local_statistics(core_xyz: np.ndarray, halo_xyz: np.ndarray, cfg: FilterConf
     """
     data = as_search_coords(*np.concatenate([core_xyz, halo_xyz]).T)
     nb = radius_knn(data, data[: len(core_xyz)], cfg.k, cfg.radius, exclude_self=True)
-    d = np.where(np.isfinite(nb.distance), nb.distance, 0.0).astype(np.float64)  # (n, k)
+    found = nb.index >= 0
+    d = np.where(found, nb.distance, np.float32(0))  # (n, k) float32
     count = nb.count
+    s1 = d.sum(axis=1, dtype=np.float64)
+    s2 = np.einsum("ij,ij->i", d, d, dtype=np.float64) if cfg.statistic == "pair" else np.zeros(len(d))
+    z = np.append(data[:, 2], np.float32(0)).astype(np.float64)  # index -1 reads the appended 0
+    zn = z[nb.index].sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = d.sum(axis=1) / count
-        z = data[:, 2].astype(np.float64)
-        zn = np.where(nb.index >= 0, z[np.maximum(nb.index, 0)], 0.0).sum(axis=1) / count
-    dz = (z[: len(core_xyz)] - zn).astype(np.float32)
-    return LocalStats(count, mean, (d * d).sum(axis=1), dz)
+        mean = s1 / count
+        dz = (z[: len(core_xyz)] - zn / count).astype(np.float32)
+    return LocalStats(count, mean, s2, dz)
 
 
 @dataclass(frozen=True)

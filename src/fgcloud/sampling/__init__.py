@@ -1,0 +1,26 @@
+"""Point sampling: inverse-density (IDS), random, voxel, FPS; and the network's sampling chain."""
+
+from fgcloud.sampling.core import (
+    fps_indices,
+    hash_uniform,
+    ids_keys,
+    random_keys,
+    select_top,
+    top_m_threshold,
+    voxel_winners,
+)
+from fgcloud.sampling.run import METHODS, SampleConfig, SampleReport, run_sample
+
+__all__ = [
+    "METHODS",
+    "SampleConfig",
+    "SampleReport",
+    "fps_indices",
+    "hash_uniform",
+    "ids_keys",
+    "random_keys",
+    "run_sample",
+    "select_top",
+    "top_m_threshold",
+    "voxel_winners",
+]

@@ -1,0 +1,102 @@
+"""The network's sampling chain: N -> N/r1 -> N/r2 -> ... with every index the layers need.
+
+Computed on the CPU, outside the network, so a data pipeline can prepare tile k+1 while the
+network runs tile k (paper Section III-C2). For each level l:
+
+* ``neighbors[l]`` : (n_l, k) int64, the k nearest points of level l among level l (self first)
+  — the neighbourhood of the FG-Conv at that level;
+* ``sub[l]`` : (n_{l+1},) int64, positions in level l of the points kept for level l+1;
+* ``pool[l]`` : (n_{l+1}, k) int64, the k nearest level-l points of each kept point (the
+  neighbourhood the down-sampling step aggregates over);
+* ``up[l]`` : (n_l,) int64, for each level-l point the nearest level-(l+1) point (nearest
+  up-sampling in the decoder).
+
+Down-sampling is IDS (inverse density, Gumbel top-k) by default, as in the paper's stages 1-4:
+level 0 uses the filter's neighbour counts when given, deeper levels use the density implied by
+the level's own k-NN distances (density ~ 1 / mean distance^2). ``random`` and ``fps`` are the
+alternatives the paper compares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgcloud.errors import OptionError
+from fgcloud.sampling.core import fps_indices, gumbel, hash_uniform, select_top
+
+CHAIN_METHODS = ("ids", "random", "fps")
+
+
+@dataclass(frozen=True)
+class Chain:
+    """Points and indices of every level; see the module docstring. Level 0 is the input."""
+
+    xyz: list[np.ndarray]
+    neighbors: list[np.ndarray]
+    sub: list[np.ndarray]
+    pool: list[np.ndarray]
+    up: list[np.ndarray]
+
+    @property
+    def sizes(self) -> list[int]:
+        return [len(x) for x in self.xyz]
+
+
+def knn(data: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """k nearest neighbours (unbounded). Returns (distance (n, k) float32, index (n, k) int64).
+
+    With fewer than k points, missing columns repeat the farthest found neighbour, so every
+    index is valid for gathers.
+    """
+    from pykdtree.kdtree import KDTree
+
+    kk = min(k, len(data))
+    tree = KDTree(np.ascontiguousarray(data, dtype=np.float32), leafsize=16)
+    d, i = tree.query(np.ascontiguousarray(queries, dtype=np.float32), k=kk)
+    d = np.asarray(d, dtype=np.float32).reshape(len(queries), kk)
+    i = np.asarray(i, dtype=np.int64).reshape(len(queries), kk)
+    if kk < k:
+        pad = k - kk
+        d = np.concatenate([d, np.repeat(d[:, -1:], pad, axis=1)], axis=1)
+        i = np.concatenate([i, np.repeat(i[:, -1:], pad, axis=1)], axis=1)
+    return d, i
+
+
+def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int = 16, method: str = "ids",
+                density: np.ndarray | None = None, seed: int = 0) -> Chain:
+    """Sampling chain of ``len(ratios)`` down-samplings of ``xyz`` (n, 3) float (tile-relative metres)."""
+    if method not in CHAIN_METHODS:
+        raise OptionError(f"sampling method must be one of {', '.join(CHAIN_METHODS)} (got {method!r})")
+    if any(r < 1 for r in ratios):
+        raise OptionError(f"sampling ratios must be >= 1 (got {ratios})")
+    pts = np.ascontiguousarray(xyz, dtype=np.float32)
+    levels, neighbors, subs, pools, ups = [pts], [], [], [], []
+    for level, ratio in enumerate(ratios):
+        dist, nbr = knn(pts, pts, k)
+        neighbors.append(nbr)
+        m = max(1, len(pts) // ratio) if len(pts) else 0
+        idx = np.arange(len(pts), dtype=np.int64)
+        if method == "random":
+            sub = select_top(hash_uniform(idx + (level << 40), seed), m)
+        elif method == "fps":
+            sub = fps_indices(pts, m)
+        else:
+            if level == 0 and density is not None:
+                log_w = -np.log1p(np.asarray(density, dtype=np.float64))
+            else:
+                # inverse density ~ mean neighbour distance squared (self excluded)
+                mean_d = dist[:, 1:].mean(axis=1, dtype=np.float64) if k > 1 else np.ones(len(pts))
+                log_w = 2.0 * np.log(np.maximum(mean_d, 1e-6))
+            sub = select_top(log_w + gumbel(idx + (level << 40), seed), m)
+        nxt = pts[sub]
+        _, pool = knn(pts, nxt, k)
+        _, up = knn(nxt, pts, 1)
+        subs.append(sub)
+        pools.append(pool)
+        ups.append(up[:, 0])
+        levels.append(nxt)
+        pts = nxt
+    neighbors.append(knn(pts, pts, k)[1])
+    return Chain(levels, neighbors, subs, pools, ups)
