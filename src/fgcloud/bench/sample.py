@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from fgcloud.bench.common import default_inputs, have_open3d, load_xyz, replicate_xyz
+from fgcloud.sampling.core import fps_indices, ids_keys, local_density, random_keys, select_top, voxel_winners
 
 ROUNDS, FACTOR = 5, 4
 METHODS = ("random", "ids_reuse", "ids", "voxel", "fps", "open3d_voxel", "open3d_fps")
@@ -33,8 +34,6 @@ LIMITS = {"fps": 10**6, "open3d_fps": 10**5}
 
 
 def _rounds(xyz: np.ndarray, method: str, spacing: float) -> list[int]:
-    from fgcloud.sampling.core import fps_indices, ids_keys, local_density, random_keys, select_top, voxel_winners
-
     sizes = [len(xyz)]
     pts = xyz
     density = None
@@ -85,8 +84,6 @@ def one(method: str, n: int) -> dict:
     xyz = replicate_xyz(base, n)
     spacing = 1 / np.sqrt(len(base) / max(len(np.unique(np.floor(base[:, :2]), axis=0)), 1))
     if method == "ids_reuse":
-        from fgcloud.sampling.core import local_density
-
         _DENSITY = local_density(xyz, np.empty((0, 3)), 2 * spacing, 16)
     if method.startswith("open3d"):
         import open3d  # noqa: F401  (import cost outside the timed region)

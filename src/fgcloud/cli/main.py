@@ -39,6 +39,12 @@ TmpDir = Annotated[Optional[str], typer.Option("--tmp-dir", help="Folder for spi
 ReportOpt = Annotated[Optional[Path], typer.Option("--report", help="Write a JSON report (config, counts, timings).")]
 
 
+class Device(str, Enum):
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
 def cli_errors(fn):
     """Turn an FgcloudError into a one-line message on stderr and its exit code (2)."""
 
@@ -240,14 +246,20 @@ def sample(
 
 # -- benchmark --------------------------------------------------------------------------------
 class BenchStage(str, Enum):
+    all = "all"
+    read = "read"
     filter = "filter"
     sample = "sample"
+    prepare = "prepare"
+    network = "network"
+    write = "write"
+    total = "total"
 
 
 @app.command()
 @cli_errors
 def benchmark(
-    stage: Annotated[BenchStage, typer.Option("--stage", help="Stage to time.")] = BenchStage.filter,
+    stage: Annotated[BenchStage, typer.Option("--stage", help="all (every pipeline stage), one of them, or filter / sample (size sweeps beside Open3D).")] = BenchStage.all,
     inputs: Annotated[Optional[list[Path]], typer.Option("--input", help="Input file(s); default: BCTS tiles or the sample.")] = None,
     points: Annotated[Optional[list[int]], typer.Option("--points", help="Sizes to time (replicating the input); repeatable.")] = None,
     repeat: Annotated[int, typer.Option("--repeat", help="Runs per figure (the median is reported).")] = 3,
@@ -255,10 +267,31 @@ def benchmark(
     end_to_end: Annotated[bool, typer.Option("--end-to-end", help="Also time the whole command on a LAZ file.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="sample: write a log-log PNG of time and memory.")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model for the network stages (default: shipped).")] = None,
+    device: Annotated[Device, typer.Option("--device")] = Device.auto,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
+    tile_points: TilePoints = 500_000,
 ) -> None:
     """Time a stage on real data, beside a peer in the same run; seconds per 10^6 points and ratios."""
-    from fgcloud.bench.common import default_inputs
+    from fgcloud.bench.common import SAMPLE, default_inputs
 
+    if stage not in (BenchStage.filter, BenchStage.sample):
+        from fgcloud.bench import pipeline
+
+        paths = list(inputs) if inputs else [SAMPLE]
+        for p in paths:
+            if not p.exists():
+                raise OptionError(f"--input {p}: no such file")
+        stages = pipeline.STAGES if stage is BenchStage.all else (stage.value,)
+        result = pipeline.run(paths, points[0] if points else None, stages, weights=weights, device=device.value,
+                              threads=threads, tile_points=tile_points, peer=peer, repeat=repeat)
+        if as_json:
+            sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        else:
+            from fgcloud.cli.render import render_pipeline
+
+            render_pipeline(result)
+        return
     paths = list(inputs) if inputs else default_inputs()
     for p in paths:
         if not p.exists():
@@ -280,30 +313,121 @@ def benchmark(
         render_benchmark(result)
 
 
-# -- commands not built yet -------------------------------------------------------------------
-def _not_built(name: str, issue: str) -> None:
-    raise FgcloudError(f"'fgcloud {name}' is not implemented yet ({issue}); nothing was done")
+# -- segment / train / evaluate ---------------------------------------------------------------
+class WriteMode(str, Enum):
+    classification = "classification"
+    extra_dim = "extra-dim"
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def _codes(text: str | None) -> tuple[int, ...]:
+    if not text:
+        return ()
+    try:
+        codes = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise OptionError(f"--keep-classes must be comma-separated class codes (got {text!r})") from None
+    if any(not 0 <= c <= 255 for c in codes):
+        raise OptionError(f"--keep-classes codes must be 0-255 (got {text!r})")
+    return codes
+
+
+@app.command()
 @cli_errors
-def segment() -> None:
-    """FG-Net semantic segmentation streamed in tiles (not built yet)."""
-    _not_built("segment", "see the segment issue")
+def segment(
+    inputs: Inputs,
+    output: Output,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model file (default: the shipped weights/fgnet-v0-ign.pt).")] = None,
+    device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
+    write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
+    probabilities: Annotated[bool, typer.Option("--probabilities", help="Add confidence and per-class probability extra dimensions.")] = False,
+    min_confidence: Annotated[float, typer.Option("--min-confidence", help="Only overwrite where the model's confidence is at least this.")] = 0.0,
+    keep_classes: Annotated[Optional[str], typer.Option("--keep-classes", help="Leave points of these codes untouched, e.g. 7,18.")] = None,
+    split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
+    halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
+    workers: Annotated[int, typer.Option("--workers", help="CPU threads preparing upcoming tiles (0: none).")] = 1,
+    prefetch: Annotated[int, typer.Option("--prefetch", help="Prepared tiles kept ready ahead of the network.")] = 2,
+    tile_points: TilePoints = 500_000,
+    report: ReportOpt = None,
+    force: Force = False,
+    tmp_dir: TmpDir = None,
+    quiet: Quiet = False,
+) -> None:
+    """Semantic segmentation with FG-Net, streamed in tiles; labels written back, every attribute kept."""
+    from fgcloud.inference.segment import SegmentRun, run_segment
+    from fgcloud.io import open_clouds
+
+    run = SegmentRun(weights=weights, device=device.value, threads=threads, tile_points=tile_points, halo=halo,
+                     write=write.value, probabilities=probabilities, min_confidence=min_confidence,
+                     keep_classes=_codes(keep_classes), split_vegetation=split_vegetation, workers=workers,
+                     prefetch=prefetch, force=force, tmp_dir=tmp_dir)
+    with open_clouds(inputs) as clouds:
+        total = sum(c.point_count for c in clouds)
+        with stage_progress(total, quiet) as progress:
+            rep = run_segment(clouds, output, run, progress=progress)
+    n = max(rep.points, 1)
+    summary = {"points": rep.points, "tiles": rep.tiles, "device": rep.device, "threads": rep.threads,
+               "weights": rep.weights, "tile_points": tile_points, "halo": halo, "class_counts": rep.class_counts,
+               "timings_s": rep.timings, "seconds_per_1e5": {k: v / n * 1e5 for k, v in rep.timings.items()},
+               "inputs": inputs, "outputs": rep.outputs}
+    _write_report(report, summary)
+    if not quiet:
+        t = rep.timings
+        say(f"fgcloud segment: {rep.points} points in {rep.tiles} tiles on {rep.device}: "
+            f"{t['total']:.1f} s ({t['total'] / n * 1e5:.3f} s per 1e5 points; network {t['network'] / n * 1e5:.3f})")
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command()
 @cli_errors
-def train() -> None:
-    """Train FG-Net (not built yet)."""
-    _not_built("train", "see the train/evaluate issue")
+def train(
+    config: Annotated[Path, typer.Option("--config", "-c", help="TOML training config (data, split, classes, model, epochs).")],
+    init: Annotated[Optional[str], typer.Option("--init", help="Start from these weights (fine-tuning).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from out_dir/last.pt.")] = False,
+    label_fraction: Annotated[Optional[float], typer.Option("--label-fraction", help="Train on this random fraction of the labels.")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", help="Override the config's epochs.")] = None,
+    out_dir: Annotated[Optional[str], typer.Option("--out", help="Override the config's out_dir.")] = None,
+) -> None:
+    """Train FG-Net on labelled files; checkpoints (weights + config + class map) in out_dir."""
+    from fgcloud.training.trainer import load_config
+    from fgcloud.training.trainer import train as run_train
+
+    if not config.exists():
+        raise OptionError(f"--config {config}: no such file")
+    cfg = load_config(config, {"label_fraction": label_fraction, "epochs": epochs, "out_dir": out_dir})
+    run_train(cfg, init=init, resume=resume, log=say)
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command()
 @cli_errors
-def evaluate() -> None:
-    """Evaluate a model: OA, mIoU, confusion matrix (not built yet)."""
-    _not_built("evaluate", "see the train/evaluate issue")
+def evaluate(
+    files: Annotated[list[str], typer.Argument(help="Labelled LAS/LAZ files.")],
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model file (default: the shipped weights).")] = None,
+    device: Annotated[Device, typer.Option("--device")] = Device.auto,
+    as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
+    tile_points: TilePoints = 500_000,
+) -> None:
+    """OA, mIoU, per-class IoU and the confusion matrix against the files' own classes."""
+    from fgcloud.evaluation.metrics import evaluate_clouds
+    from fgcloud.inference.predict import resolve_device
+    from fgcloud.inference.segment import DEFAULT_WEIGHTS
+    from fgcloud.io import open_clouds
+    from fgcloud.models.weights import load_model
+
+    dev = resolve_device(device.value)
+    model, class_map, _ = load_model(weights or str(DEFAULT_WEIGHTS), dev)
+    with open_clouds(files) as clouds:
+        res = evaluate_clouds(model, class_map, clouds, tile_points=tile_points, device=dev)
+    if plot:
+        from fgcloud.cli.render import plot_confusion
+
+        plot_confusion(res, plot)
+    if as_json:
+        sys.stdout.write(json.dumps(res, indent=2) + "\n")
+    else:
+        from fgcloud.cli.render import render_scores
+
+        render_scores(res)
 
 
 def main() -> None:

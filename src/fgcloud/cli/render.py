@@ -77,3 +77,57 @@ def render_benchmark(result: dict) -> None:
     for r in rows:
         t.add_row(f"{r['points']:,}", *[f"{r[k]:.3f}" for k in keys], *[f"{r[k]:.2f}x" for k in ratio_keys])
     out.print(t)
+
+
+def render_scores(res: dict) -> None:
+    """OA, mIoU, per-class table and the confusion matrix."""
+    out.print(f"OA {res['oa']:.4f}   mIoU {res['miou']:.4f}   ({res['points']:,} labelled points)")
+    t = Table(title="per class", title_justify="left")
+    for col in ("class", "IoU", "precision", "recall", "points"):
+        t.add_column(col, justify="right")
+    for name, r in res["per_class"].items():
+        f = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+        t.add_row(name, f(r["iou"]), f(r["precision"]), f(r["recall"]), f"{r['points']:,}")
+    out.print(t)
+    c = Table(title="confusion (rows: truth, columns: prediction)", title_justify="left")
+    c.add_column("")
+    for name in res["classes"]:
+        c.add_column(name, justify="right")
+    for name, row in zip(res["classes"], res["confusion"], strict=True):
+        c.add_row(name, *[f"{v:,}" for v in row])
+    out.print(c)
+
+
+def plot_confusion(res: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    cm = np.asarray(res["confusion"], dtype=float)
+    norm = cm / np.maximum(cm.sum(axis=1, keepdims=True), 1)
+    fig, ax = plt.subplots(figsize=(5, 4.4))
+    ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(res["classes"])), res["classes"], rotation=45, ha="right")
+    ax.set_yticks(range(len(res["classes"])), res["classes"])
+    for i in range(len(cm)):
+        for j in range(len(cm)):
+            ax.text(j, i, f"{int(cm[i, j]):,}", ha="center", va="center", fontsize=7,
+                    color="white" if norm[i, j] > 0.5 else "black")
+    ax.set(xlabel="prediction", ylabel="truth", title=f"OA {res['oa']:.3f}  mIoU {res['miou']:.3f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def render_pipeline(result: dict) -> None:
+    t = Table(title=(f"benchmark: {result['points']:,} points, {result['device']} ({result['device_name']}), "
+                     f"{result['threads']} threads, tiles of {result['tile_points']:,}"), title_justify="left")
+    for col in ("stage", "seconds", "s per 1e5 points", "points/s"):
+        t.add_column(col, justify="right")
+    for k, v in result["seconds"].items():
+        t.add_row(k, f"{v:.3f}", f"{result['seconds_per_1e5'][k]:.4f}", f"{result['points_per_s'][k]:,.0f}")
+    out.print(t)
+    if "filter_speedup_vs_open3d" in result:
+        out.print(f"filter: {result['filter_speedup_vs_open3d']:.2f}x faster than Open3D on the same points")
+    out.print(f"peak RSS {result['peak_rss_mb']:.0f} MiB")

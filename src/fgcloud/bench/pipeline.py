@@ -1,0 +1,135 @@
+"""``fgcloud benchmark`` (default stage ``all``): seconds per 10^5 points for each stage of the
+segmentation pipeline, on real data, plus a peer where one is installed.
+
+What each figure includes (N = points of the benchmark input):
+* ``read``: decoding the input once (LAZ through lazrs), all chunks.
+* ``filter``: fgcloud's filter computation (Algorithm 1: neighbour search, statistics, fit,
+  decision) on the whole input in memory; ``filter_open3d`` the Open3D pair on the same points.
+* ``prepare``: CPU preparation of every tile (features, the IDS chain, neighbour / pooling /
+  up-sampling indices) at the given tile size, including the halo points.
+* ``network``: the network's forward pass over every prepared tile (inference mode, autocast on
+  CUDA), including the copy to the device and the softmax; excludes ``prepare``.
+* ``write``: encoding N points to LAZ with a new classification.
+* ``total``: ``fgcloud segment`` end to end on the file (read + tile + prepare + network + write,
+  with CPU preparation overlapped with the network), as a user runs it; no filter.
+
+The paper's two figures differ by 4.6x because they time different things: 0.05 s per 10^5
+points for a whole segmentation vs 18.6 Hz on 5x10^5-point scans (0.011 s per 10^5), a network
+forward on points already in GPU memory. ``network`` here is the latter's counterpart.
+"""
+
+from __future__ import annotations
+
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fgcloud.bench.common import have_open3d, load_xyz, peak_rss_mb
+from fgcloud.io import open_cloud
+
+STAGES = ("read", "filter", "prepare", "network", "write", "total")
+
+
+def _device_name(device: str) -> str:
+    import torch
+
+    if device == "cuda":
+        return torch.cuda.get_device_name(0)
+    return platform.processor() or platform.machine()
+
+
+def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES, *, weights: str | None = None,
+        device: str = "auto", threads: int = 0, tile_points: int = 500_000, peer: bool = True,
+        repeat: int = 1) -> dict:
+    import torch
+
+    from fgcloud.inference.segment import SegmentRun, load_predictor, run_segment
+    from fgcloud.replicate import replicate
+
+    with tempfile.TemporaryDirectory(prefix="fgcloud-bench-") as tmp:
+        src = Path(tmp) / "input.laz"
+        if points:
+            replicate(inputs, src, points)
+        elif len(inputs) == 1:
+            src = Path(inputs[0])
+        else:
+            replicate(inputs, src, sum(open_cloud(p).point_count for p in inputs))
+        cloud = open_cloud(src)
+        n = cloud.point_count
+        run_cfg = SegmentRun(weights=weights, device=device, threads=threads, tile_points=tile_points, force=True)
+        predictor, wpath, dev = load_predictor(run_cfg)
+        out: dict = {"points": n, "device": dev, "device_name": _device_name(dev), "threads": torch.get_num_threads(),
+                     "tile_points": tile_points, "weights": wpath, "input": [str(p) for p in inputs],
+                     "replicated": bool(points), "seconds": {}, "runs": {}}
+
+        def timed(name, fn):
+            times = []
+            for _ in range(max(repeat, 1)):
+                t = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - t)
+            out["runs"][name] = times
+            out["seconds"][name] = float(np.median(times))
+
+        if "read" in stages:
+            timed("read", lambda: sum(len(c) for c in cloud.chunks()))
+        if "filter" in stages:
+            from fgcloud.bench.filter import _density, open3d_filter
+            from fgcloud.filtering import FilterConfig, auto_radius, filter_array
+
+            xyz = load_xyz([src])
+            cfg = FilterConfig(radius=auto_radius(_density(xyz)))
+            timed("filter", lambda: filter_array(xyz, cfg))
+            if peer and have_open3d():
+                timed("filter_open3d", lambda: open3d_filter(xyz, cfg.radius))
+        if "prepare" in stages or "network" in stages:
+            from fgcloud.tiling.tiled import TiledCloud, workdir_for
+
+            tiled = TiledCloud.build([cloud], workdir_for(tmp), tile_points=tile_points, halo=10.0)
+            blocks = [np.concatenate(t.load()) for t in tiled.tiles]
+            cores = [t.n_core for t in tiled.tiles]
+            prepared = []
+
+            def prep():
+                prepared.clear()
+                for b, c in zip(blocks, cores, strict=True):
+                    prepared.append(predictor.prepare_tile(b[:c], b[c:]))
+
+            timed("prepare", prep)
+            if "network" in stages:
+                predictor.run(*prepared[0])  # warm-up (allocator, kernels)
+                if dev == "cuda":
+                    torch.cuda.synchronize()
+
+                def net():
+                    for p, c in prepared:
+                        predictor.run(p, c)
+                    if dev == "cuda":
+                        torch.cuda.synchronize()
+
+                timed("network", net)
+        if "write" in stages:
+            from fgcloud.io import output_header, write_cloud
+
+            chunks = list(cloud.chunks())
+
+            def write():
+                with write_cloud(Path(tmp) / "w.laz", output_header(cloud.header), "laz") as sink:
+                    for c in chunks:
+                        sink.write_points(c)
+
+            timed("write", write)
+        if "total" in stages:
+            def total():
+                run_segment([cloud], str(Path(tmp) / "seg.laz"), run_cfg, predictor=predictor)
+
+            timed("total", total)
+        out["seconds_per_1e5"] = {k: v / n * 1e5 for k, v in out["seconds"].items()}
+        if "filter_open3d" in out["seconds"]:
+            out["filter_speedup_vs_open3d"] = out["seconds"]["filter_open3d"] / out["seconds"]["filter"]
+        out["points_per_s"] = {k: n / v for k, v in out["seconds"].items() if v > 0}
+        out["peak_rss_mb"] = peak_rss_mb()
+        return out

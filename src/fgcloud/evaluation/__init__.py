@@ -1,0 +1,1 @@
+"""Metrics: confusion matrix, OA, IoU."""

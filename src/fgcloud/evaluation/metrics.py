@@ -1,0 +1,64 @@
+"""Confusion matrix, overall accuracy and IoU; evaluating a model on labelled files.
+
+``evaluate_clouds`` runs the files through the same tiled inference path as ``segment``
+(``TiledCloud`` + ``predict_tiles``) and compares with the files' ASPRS classes mapped through the
+model's class map; points whose code the map ignores do not count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fgcloud.inference.predict import ClassMap
+
+
+def confusion(truth: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
+    """(n, n) int64, rows = truth, columns = prediction; truth < 0 is ignored."""
+    ok = truth >= 0
+    return np.bincount(truth[ok] * n + pred[ok], minlength=n * n).reshape(n, n)
+
+
+def scores(cm: np.ndarray, names: tuple[str, ...] | list[str]) -> dict:
+    """OA, mIoU over classes present in the truth, per-class IoU/precision/recall."""
+    tp = np.diag(cm).astype(np.float64)
+    truth = cm.sum(axis=1).astype(np.float64)
+    pred = cm.sum(axis=0).astype(np.float64)
+    union = truth + pred - tp
+    present = truth > 0
+    iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
+    per_class = {
+        name: {"iou": float(iou[i]) if present[i] else None, "precision": float(tp[i] / pred[i]) if pred[i] else None,
+               "recall": float(tp[i] / truth[i]) if truth[i] else None, "points": int(truth[i])}
+        for i, name in enumerate(names)
+    }
+    total = cm.sum()
+    return {"oa": float(tp.sum() / total) if total else float("nan"),
+            "miou": float(np.nanmean(iou[present])) if present.any() else float("nan"),
+            "per_class": per_class, "confusion": cm.tolist(), "classes": list(names), "points": int(total)}
+
+
+def evaluate_clouds(model, class_map: ClassMap, clouds, *, tile_points: int = 500_000, halo: float = 10.0,
+                    device: str = "cpu", workers: int = 1) -> dict:
+    """Scores of ``model`` on labelled ``clouds`` (each file on its own), pooled over all files."""
+    from fgcloud.inference.predict import Predictor, predict_tiles
+    from fgcloud.tiling.tiled import TiledCloud, workdir_for
+
+    n = len(class_map.names)
+    cm = np.zeros((n, n), dtype=np.int64)
+    predictor = Predictor(model, class_map, device)
+    for cloud in clouds:
+        workdir = workdir_for(None)
+        tiled = TiledCloud.build([cloud], workdir, tile_points=tile_points, halo=halo)
+        try:
+            pred = np.zeros(tiled.n_points, dtype=np.int64)
+            for index, probs in predict_tiles(predictor, tiled.tiles, workers=workers):
+                pred[index] = probs.argmax(axis=1)
+            truth = np.concatenate([class_map.to_model(np.asarray(r.classification))
+                                    for _, r in tiled.stores[0].chunks(1 << 20)]) if tiled.n_points else np.zeros(0, np.int64)
+            cm += confusion(truth, pred, n)
+        finally:
+            tiled.cleanup()
+            for p in workdir.glob("*"):
+                p.unlink()
+            workdir.rmdir()
+    return scores(cm, class_map.names)

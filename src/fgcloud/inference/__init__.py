@@ -1,0 +1,1 @@
+"""Tiled inference shared by segment, evaluate and validation."""

@@ -1,0 +1,159 @@
+"""One inference path for ``segment``, ``evaluate`` and training-time validation.
+
+``Predictor`` wraps a model and its metadata (class map, tile and prepare settings). For one
+tile it prepares the network input from core + halo points (halo points are context only), runs
+the network under ``torch.inference_mode()`` (autocast on CUDA), and returns class
+probabilities for the core points alone. ``predict_tiles`` streams a ``TiledCloud`` through it
+with a bounded prefetch queue: worker threads prepare tile k+1.. while the network runs tile k.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgcloud.errors import OptionError
+from fgcloud.models.inputs import Prepared, prepare
+from fgcloud.tiling.tiled import Tile
+
+
+@dataclass(frozen=True)
+class ClassMap:
+    """ASPRS codes <-> model classes. Codes not in ``codes`` are ignored in training/evaluation."""
+
+    names: tuple[str, ...]
+    codes: dict[int, int]  # ASPRS code -> model class
+    write_codes: tuple[int, ...]  # model class -> ASPRS code written on output
+
+    def to_model(self, classification: np.ndarray) -> np.ndarray:
+        lut = np.full(256, -1, dtype=np.int64)
+        for code, cls in self.codes.items():
+            lut[code] = cls
+        return lut[np.asarray(classification, dtype=np.int64) & 0xFF]
+
+    def to_asprs(self, model_class: np.ndarray) -> np.ndarray:
+        return np.asarray(self.write_codes, dtype=np.uint8)[model_class]
+
+    def to_dict(self) -> dict:
+        return {"names": list(self.names), "codes": {str(k): v for k, v in self.codes.items()},
+                "write_codes": list(self.write_codes)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ClassMap:
+        return cls(tuple(d["names"]), {int(k): int(v) for k, v in d["codes"].items()}, tuple(d["write_codes"]))
+
+
+#: ground (2), vegetation (3, 4, 5), building (6, IGN 67), water (9), bridge deck (17)
+DEFAULT_CLASS_MAP = ClassMap(
+    names=("ground", "vegetation", "building", "water", "bridge"),
+    codes={2: 0, 3: 1, 4: 1, 5: 1, 6: 2, 67: 2, 9: 3, 17: 4},
+    write_codes=(2, 5, 6, 9, 17),
+)
+
+
+def resolve_device(name: str) -> str:
+    """``auto`` -> cuda when available, else cpu; ``cuda`` without a GPU is an error."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise OptionError("--device cuda: no CUDA device is available (use --device cpu or auto)")
+    if name not in ("cpu", "cuda"):
+        raise OptionError(f"--device must be auto, cpu or cuda (got {name!r})")
+    return name
+
+
+@dataclass
+class Predictor:
+    model: object  # FGNet
+    class_map: ClassMap
+    device: str = "cpu"
+    seed: int = 0
+    timings: dict = field(default_factory=lambda: {"prepare": 0.0, "network": 0.0})
+
+    def prepare_tile(self, core: np.ndarray, halo: np.ndarray) -> tuple[Prepared, int]:
+        cfg = self.model.cfg
+        block = np.concatenate([core, halo])
+        t = time.perf_counter()
+        prepared = prepare(block, cfg.stages, cfg.k, cfg.ratio, seed=self.seed)
+        self.timings["prepare"] += time.perf_counter() - t
+        return prepared, len(core)
+
+    def run(self, prepared: Prepared, n_core: int) -> np.ndarray:
+        """Class probabilities of the first ``n_core`` points. (n_core, C) float32."""
+        import torch
+
+        from fgcloud.models.inputs import to_tensors
+
+        if prepared.n_points == 0:
+            return np.zeros((0, self.model.cfg.num_classes), dtype=np.float32)
+        t = time.perf_counter()
+        batch = to_tensors(prepared, self.device)
+        with torch.inference_mode():
+            if self.device == "cuda":
+                with torch.autocast("cuda", dtype=torch.float16):
+                    logits = self.model(batch)["logits"]
+            else:
+                logits = self.model(batch)["logits"]
+            probs = torch.softmax(logits[:n_core].float(), dim=1).cpu().numpy()
+        self.timings["network"] += time.perf_counter() - t
+        return probs
+
+
+def predict_tiles(predictor: Predictor, tiles: Sequence[Tile], workers: int = 1, prefetch: int = 2,
+                  on_tile: Callable[[Tile], None] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yield (global index of core points, probabilities) per tile, in tile order.
+
+    ``workers`` threads load and prepare upcoming tiles into a queue of at most ``prefetch``
+    prepared tiles while the network runs; with ``workers=0`` everything runs in this thread.
+    """
+    if workers <= 0:
+        for tile in tiles:
+            core, halo = tile.load()
+            prepared, n = predictor.prepare_tile(core, halo)
+            yield core["index"], predictor.run(prepared, n)
+            if on_tile:
+                on_tile(tile)
+        return
+    slots: list[queue.Queue] = [queue.Queue(maxsize=1) for _ in tiles]
+    budget = threading.Semaphore(max(prefetch, 1))
+    next_tile = iter(range(len(tiles)))
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def worker() -> None:
+        while not stop.is_set():
+            with lock:
+                i = next(next_tile, None)
+            if i is None:
+                return
+            budget.acquire()
+            try:
+                core, halo = tiles[i].load()
+                slots[i].put((core["index"], predictor.prepare_tile(core, halo), None))
+            except BaseException as exc:  # handed to the consumer, which re-raises it
+                slots[i].put((None, None, exc))
+
+    threads = [threading.Thread(target=worker, daemon=True) for _ in range(workers)]
+    for th in threads:
+        th.start()
+    try:
+        for i, tile in enumerate(tiles):
+            index, item, exc = slots[i].get()
+            budget.release()
+            if exc is not None:
+                raise exc
+            prepared, n = item
+            yield index, predictor.run(prepared, n)
+            if on_tile:
+                on_tile(tile)
+    finally:
+        stop.set()
+        for _ in threads:
+            budget.release()

@@ -1,0 +1,202 @@
+"""``fgcloud segment``: stream files through FG-Net in tiles and write labels back.
+
+Reader -> tiler (tiles of ``tile_points`` core points + a halo of context) -> CPU preparation
+(sampling chain, neighbour and up-sampling indices) in worker threads, ``prefetch`` tiles ahead
+-> network -> per-point results in disk-backed columns -> writer, same points, same order, every
+attribute kept, ``classification`` (or a ``pred_class`` extra dimension) set from the model.
+
+Halo points are context only: each point's label comes from the one tile whose core holds it,
+so there are no seams and no duplicates.
+
+Vegetation is written back as ASPRS 3/4/5 by height above the nearest predicted ground point
+(< 0.5 m low, 0.5-1.5 m medium, above high: IGN LiDAR HD's definitions), unless
+``split_vegetation`` is off (then the class map's code, 5).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fgcloud.errors import OptionError
+from fgcloud.inference.predict import Predictor, predict_tiles, resolve_device
+from fgcloud.io import PointCloud, check_target
+from fgcloud.tiling.engine import OutputStream, PointColumns, output_targets, with_extra_dims, write_points
+from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud, workdir_for
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[3] / "weights" / "fgnet-v0-ign.pt"
+VEGETATION_BREAKS = (0.5, 1.5)  # metres: low (3) / medium (4) / high (5) vegetation
+
+
+@dataclass(frozen=True)
+class SegmentRun:
+    weights: str | None = None
+    device: str = "auto"
+    threads: int = 0
+    tile_points: int = DEFAULT_TILE_POINTS
+    halo: float = 10.0
+    write: str = "classification"  # or "extra-dim"
+    probabilities: bool = False
+    min_confidence: float = 0.0
+    keep_classes: tuple[int, ...] = ()
+    split_vegetation: bool = True
+    workers: int = 1
+    prefetch: int = 2
+    force: bool = False
+    tmp_dir: str | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.write not in ("classification", "extra-dim"):
+            raise OptionError(f"--write must be classification or extra-dim (got {self.write!r})")
+        if not 0 <= self.min_confidence <= 1:
+            raise OptionError(f"--min-confidence must be in [0, 1] (got {self.min_confidence})")
+        if self.halo < 0:
+            raise OptionError(f"--halo must be >= 0 metres (got {self.halo})")
+
+
+@dataclass
+class SegmentReport:
+    points: int = 0
+    tiles: int = 0
+    device: str = "cpu"
+    threads: int = 0
+    weights: str = ""
+    class_counts: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    outputs: list = field(default_factory=list)
+
+
+def load_predictor(run: SegmentRun):
+    import torch
+
+    from fgcloud.models.weights import load_model
+
+    device = resolve_device(run.device)
+    if run.threads:
+        torch.set_num_threads(run.threads)
+    weights = run.weights or str(DEFAULT_WEIGHTS)
+    model, class_map, _ = load_model(weights, device)
+    return Predictor(model, class_map, device, seed=run.seed), weights, device
+
+
+def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress: Progress | None = None,
+                predictor: Predictor | None = None) -> SegmentReport:
+    """Segment ``clouds`` (one cloud; one output per input) into ``output``."""
+    import torch
+
+    if len(clouds) > 1 and not Path(output).is_dir():
+        raise OptionError(f"{output}: with several inputs, -o must be an existing folder (one output per input)")
+    targets = [output] if len(clouds) == 1 else [str(Path(output) / Path(c.name).name) for c in clouds]
+    for t in targets:
+        check_target(t, clouds, run.force)
+    t0 = time.perf_counter()
+    weights = ""
+    if predictor is None:
+        predictor, weights, _ = load_predictor(run)
+    cmap = predictor.class_map
+    report = SegmentReport(device=predictor.device, threads=torch.get_num_threads(), weights=weights)
+    timings = {"load_model": time.perf_counter() - t0}
+    workdir = workdir_for(run.tmp_dir)
+    tiled = TiledCloud(clouds, workdir)
+    try:
+        t = time.perf_counter()
+        tiled.decode(progress=progress)
+        timings["read"] = time.perf_counter() - t
+        t = time.perf_counter()
+        tiled.spill(run.tile_points, run.halo, progress=progress)
+        timings["tile"] = time.perf_counter() - t
+        n = tiled.n_points
+        report.points, report.tiles = n, len(tiled.tiles)
+        cols = PointColumns(workdir, n)
+        pred = cols.add("pred", np.uint8)
+        conf = cols.add("conf", np.float32)
+        prob_cols = [cols.add(f"p{i}", np.float16) for i in range(len(cmap.names))] if run.probabilities else []
+        code = cols.add("code", np.uint8)
+        t = time.perf_counter()
+        predictor.timings.update(prepare=0.0, network=0.0)
+        for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
+                                          on_tile=(lambda tile: progress("network", tile.n_core)) if progress else None):
+            cls = probs.argmax(axis=1)
+            pred[index] = cls
+            conf[index] = probs.max(axis=1)
+            for i, c in enumerate(prob_cols):
+                c[index] = probs[:, i]
+            code[index] = cmap.to_asprs(cls)
+        timings["segment"] = time.perf_counter() - t
+        timings["prepare"] = predictor.timings["prepare"]
+        timings["network"] = predictor.timings["network"]
+        if run.split_vegetation and "vegetation" in cmap.names and "ground" in cmap.names:
+            t = time.perf_counter()
+            _split_vegetation(tiled, pred, code, cmap.names.index("vegetation"), cmap.names.index("ground"))
+            timings["vegetation_split"] = time.perf_counter() - t
+        t = time.perf_counter()
+        dims = []
+        if run.write == "extra-dim":
+            dims.append(("pred_class", "u1"))
+        if run.probabilities:
+            dims.append(("confidence", "f4"))
+            dims += [(f"prob_{name}", "f4") for name in cmap.names]
+        headers = [with_extra_dims(c.header, dims) for c in clouds]
+        counts = np.zeros(256, dtype=np.int64)
+        keep = np.zeros(256, dtype=bool)
+        keep[list(run.keep_classes)] = True
+
+        from fgcloud.tiling.engine import convert_records
+
+        def select(start: int, records):
+            k = int(np.searchsorted(tiled.offsets, start, side="right") - 1)
+            out = convert_records(records, headers[k])
+            sl = slice(start, start + len(records))
+            new = np.asarray(code[sl])
+            original = np.asarray(out.classification)
+            apply = (np.asarray(conf[sl]) >= run.min_confidence) & ~keep[original]
+            if run.write == "classification":
+                out.classification = np.where(apply, new, original).astype(np.uint8)
+            else:
+                out["pred_class"] = new
+            if run.probabilities:
+                out["confidence"] = np.asarray(conf[sl])
+                for name, c in zip(cmap.names, prob_cols, strict=True):
+                    out[f"prob_{name}"] = np.asarray(c[sl], dtype=np.float32)
+            counts[:] += np.bincount(np.where(apply, new, original) if run.write == "classification" else new,
+                                     minlength=256)[:256]
+            return out
+
+        written = write_points(tiled, [OutputStream(output_targets(tiled, output), headers, select)],
+                               progress=progress)
+        if sum(written[0]) != n:
+            raise OptionError(f"internal error: wrote {sum(written[0])} of {n} points")
+        timings["write"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t0
+        report.timings = timings
+        report.class_counts = {str(c): int(v) for c, v in enumerate(counts) if v}
+        report.outputs = output_targets(tiled, output)
+        return report
+    finally:
+        tiled.cleanup()
+        for p in Path(workdir).glob("*"):
+            p.unlink(missing_ok=True)
+        Path(workdir).rmdir()
+
+
+def _split_vegetation(tiled: TiledCloud, pred: np.ndarray, code: np.ndarray, veg: int, ground: int) -> None:
+    """ASPRS 3/4/5 for vegetation by height above the nearest predicted ground point (per tile)."""
+    from pykdtree.kdtree import KDTree
+
+    for tile in tiled.tiles:
+        core, halo = tile.load()
+        pts = np.concatenate([core, halo])
+        p = np.asarray(pred[pts["index"]])
+        g = p == ground
+        is_veg = np.flatnonzero(p[: len(core)] == veg)
+        if not g.any() or not len(is_veg):
+            continue
+        gxy = np.ascontiguousarray(np.c_[pts["x"][g], pts["y"][g]])
+        _, nearest = KDTree(gxy).query(np.ascontiguousarray(np.c_[core["x"][is_veg], core["y"][is_veg]]), k=1)
+        hag = core["z"][is_veg] - pts["z"][g][np.asarray(nearest).reshape(-1)]
+        classes = np.where(hag < VEGETATION_BREAKS[0], 3, np.where(hag < VEGETATION_BREAKS[1], 4, 5)).astype(np.uint8)
+        code[core["index"][is_veg]] = classes

@@ -1,0 +1,1 @@
+"""FG-Net models: architecture, registry, inputs, losses."""

@@ -1,0 +1,1 @@
+"""Network layers (no I/O, no CLI)."""

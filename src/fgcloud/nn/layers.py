@@ -1,0 +1,229 @@
+"""FG-Net's layers (paper Section III-B): FG-Conv (PFM + GCM + AG), the residual block, the
+Gumbel-softmax sampler and the non-local global attention.
+
+Layers hold parameters only: no device, no state between calls. Auxiliary outputs (the kernel
+deformations the kernel losses need) are returned from ``forward``. Neighbour indices come from
+outside (the CPU sampling chain); the layers are gathers, matmuls and softmaxes.
+
+Shapes: N points at the layer's level, K neighbours, C channels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (N, C), idx (M, K) int64 -> (M, K, C)."""
+    return x[idx]
+
+
+class Mlp(nn.Sequential):
+    """Shared 1x1 convolution on points: Linear + norm + LeakyReLU (or plain Linear).
+
+    ``norm="layer"`` (default) normalises each point on its own, so a point's output does not
+    depend on the other points of its tile, nor on train/eval mode: one tile per batch on a CPU
+    gives BatchNorm noisy statistics, and its running averages then disagree with training
+    (measured: 98% train vs 27% eval accuracy on a 600-point overfit). ``"batch"`` is BatchNorm.
+    """
+
+    def __init__(self, c_in: int, c_out: int, act: bool = True, norm: str = "layer") -> None:
+        layers: list[nn.Module] = [nn.Linear(c_in, c_out, bias=not act)]
+        if act:
+            layers += [nn.LayerNorm(c_out) if norm == "layer" else nn.BatchNorm1d(c_out), nn.LeakyReLU(0.2)]
+        super().__init__(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        return super().forward(x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
+
+
+def kernel_points(n: int) -> torch.Tensor:
+    """``n`` kernel point positions in the unit ball: the centre, then a Fibonacci sphere of
+    radius 0.66 (a fixed, deterministic stand-in for KPConv's optimised dispositions). (n, 3)."""
+    if n == 1:
+        return torch.zeros(1, 3)
+    i = torch.arange(n - 1, dtype=torch.float64) + 0.5
+    phi = torch.acos(1 - 2 * i / (n - 1))
+    theta = math.pi * (1 + 5**0.5) * i
+    sphere = torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], 1)
+    return torch.cat([torch.zeros(1, 3, dtype=torch.float64), 0.66 * sphere]).float()
+
+
+@dataclass(frozen=True)
+class ConvSpec:
+    """What an FG-Conv needs to know of its level, and the ablation switches."""
+
+    k: int
+    kernel_points: int = 7
+    use_pfm: bool = True
+    use_gcm: bool = True
+    use_ag: bool = True
+    gcm_mode: str = "factorized"  # or "full" (KPConv's per-kernel-point weights)
+    deform: bool = True
+    sigma: float = 0.5  # kernel influence, in units of the level radius
+    m_const: float = 2.0  # the paper's m in exp(-d^2 / (m sigma^2))
+    norm: str = "layer"
+
+
+class FGConv(nn.Module):
+    """FG-Conv on each point's K neighbours.
+
+    forward(xyz (N,3) metres, feat (N,C), nbr (N,K), radius) ->
+        (out (N, c_out), deformed kernel points (N, Ns, 3) in radius units or None,
+         relative neighbour positions (N, K, 3) in radius units)
+    """
+
+    def __init__(self, c_in: int, c_out: int, spec: ConvSpec) -> None:
+        super().__init__()
+        self.spec = spec
+        p = 3 + c_in  # neighbour vector: relative xyz + features
+        self.c_mid = 2 * p  # paper: f_mid = 6 + 2 f_in
+        f_int = 0
+        if spec.use_pfm:
+            self.w1 = nn.Linear(spec.k, spec.k)  # Eq. 4: z = softmax(W1 r), W1 in R^{K x K}
+            f_int += self.c_mid
+        if spec.use_gcm:
+            ns = spec.kernel_points
+            self.register_buffer("kernel", kernel_points(ns), persistent=False)
+            if spec.gcm_mode == "full":
+                self.w_ker = nn.Parameter(torch.randn(ns * p, self.c_mid) / math.sqrt(ns * p))
+            else:
+                self.w_ker = nn.Linear(p, self.c_mid, bias=False)
+                self.kernel_gain = nn.Linear(ns, self.c_mid)
+            self.offset = nn.Linear(c_in, ns * 3) if spec.deform else None
+            if self.offset is not None:
+                nn.init.zeros_(self.offset.weight)
+                nn.init.zeros_(self.offset.bias)
+            f_int += self.c_mid
+        if f_int == 0:  # both branches ablated: aggregate the raw neighbour vectors
+            f_int = p
+        self.f_int = f_int
+        if spec.use_ag:
+            self.w2 = nn.Linear(f_int, 1, bias=False)  # Eq. 8: one attentive score per neighbour
+        self.mlp = Mlp(f_int, c_out, norm=spec.norm)
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, radius: float):
+        spec = self.spec
+        rel = (gather(xyz, nbr) - xyz[:, None, :]) / radius  # (N, K, 3), translation invariant
+        pk = torch.cat([rel, gather(feat, nbr)], dim=-1)  # P_k, (N, K, p = 3+C)
+        # F^i = [z * P_k, P_k, F2_k] (PFM then GCM) is never materialised: every use of it below
+        # (the mean over K, the attention scores, the attention-weighted sum) is linear in its
+        # blocks, so each block is reduced on its own. Same numbers, a third of the memory traffic.
+        blocks: list[tuple[torch.Tensor, torch.Tensor | None]] = []  # (block (N,K,c), row weight (N,K) or None)
+        kernel = None
+        if spec.use_pfm:
+            pi = torch.cat([torch.zeros_like(xyz), feat], dim=-1)  # the centre's own vector (N, p)
+            g = F.cosine_similarity(pk, pi[:, None, :], dim=-1, eps=1e-6)  # Eq. 3, (N, K)
+            z = torch.softmax(self.w1(g), dim=-1)  # Eq. 4, (N, K)
+            blocks += [(pk, z), (pk, None)]  # F1 = [P', P] with P' = z * P_k
+        if spec.use_gcm:
+            base = self.kernel[None]  # (1, Ns, 3)
+            kernel = base + self.offset(feat).view(-1, base.shape[1], 3) if self.offset is not None else base
+            k_exp = kernel.expand(len(rel), -1, -1)
+            # squared distances neighbour <-> kernel point, (N, K, Ns), via |a|^2 + |b|^2 - 2ab
+            d2 = ((rel * rel).sum(-1, keepdim=True) + (k_exp * k_exp).sum(-1)[:, None, :]
+                  - 2 * torch.bmm(rel, k_exp.transpose(1, 2))).clamp_min(0)
+            corr = torch.exp(-d2 / (spec.m_const * spec.sigma**2)) / base.shape[1]  # Eq. 6, (N, K, Ns)
+            if spec.gcm_mode == "full":
+                f2 = (corr[..., :, None] * pk[..., None, :]).flatten(-2) @ self.w_ker  # Eq. 7, W per kernel point
+            else:
+                f2 = self.kernel_gain(corr) * self.w_ker(pk)  # factorised Eq. 7, (N, K, c_mid)
+            blocks.append((f2, None))
+        if not blocks:
+            blocks = [(pk, None)]
+        # f^h = mean_k F^i_k (the paper sums; the mean keeps scales independent of K)
+        fh = torch.cat([_wsum(b, w, None) / b.shape[1] for b, w in blocks], dim=-1)  # (N, f_int)
+        if spec.use_ag:
+            weights = self.w2.weight[0]  # (f_int,)
+            scores, start = 0, 0
+            for b, w in blocks:
+                part = b @ weights[start : start + b.shape[-1]]  # (N, K)
+                scores = scores + (part * w if w is not None else part)
+                start += b.shape[-1]
+            alpha = torch.softmax(scores, dim=1)  # (N, K): softmax over the neighbours
+            fa = torch.cat([_wsum(b, w, alpha) for b, w in blocks], dim=-1)  # f^a = sum_k alpha_k F^i_k
+            fb = fh + fa * fh  # f^c = f^a * f^h ; f^b = f^h + f^c
+        else:
+            fb = fh
+        return self.mlp(fb), kernel, rel
+
+
+def _wsum(block: torch.Tensor, w: torch.Tensor | None, alpha: torch.Tensor | None) -> torch.Tensor:
+    """sum_k (w_k * alpha_k) block_k over the neighbour axis. block (N,K,c), w/alpha (N,K) -> (N,c)."""
+    if w is None and alpha is None:
+        return block.sum(dim=1)
+    coef = w if alpha is None else (alpha if w is None else w * alpha)
+    return torch.bmm(coef.unsqueeze(1), block).squeeze(1)
+
+
+class ResidualBlock(nn.Module):
+    """RLB: 1x1 down to D_out/M, FG-Conv, 1x1 up to D_out, plus a (projected) skip link."""
+
+    def __init__(self, c_in: int, c_out: int, spec: ConvSpec, m: int = 8) -> None:
+        super().__init__()
+        mid = max(c_out // m, 4)
+        self.down = Mlp(c_in, mid, norm=spec.norm)
+        self.conv = FGConv(mid, mid, spec)
+        self.up = Mlp(mid, c_out, act=False)
+        self.skip = Mlp(c_in, c_out, act=False) if c_in != c_out else nn.Identity()
+        self.act = nn.LeakyReLU(0.2)
+
+    def forward(self, xyz, feat, nbr, radius):
+        h, kernel, rel = self.conv(xyz, self.down(feat), nbr, radius)
+        return self.act(self.up(h) + self.skip(feat)), kernel, rel
+
+
+class GumbelSampler(nn.Module):
+    """GSS (Section III-C1): an MLP scores every point; keep ``m`` of them.
+
+    Training: Gumbel noise on the log-scores, temperature ``tau``; the m largest perturbed scores
+    are selected (hard) and their features scaled by y / stop_grad(y), y = softmax((log s + g)/tau),
+    so the forward value is unchanged and the scores receive gradients (straight-through).
+    Inference: the m largest scores, no noise (deterministic).
+    """
+
+    def __init__(self, c_in: int, norm: str = "layer") -> None:
+        super().__init__()
+        self.score = nn.Sequential(Mlp(c_in, max(c_in // 4, 8), norm=norm), nn.Linear(max(c_in // 4, 8), 1))
+
+    def forward(self, xyz, feat, m: int, tau: float, generator: torch.Generator | None = None):
+        log_s = torch.log_softmax(self.score(feat).squeeze(-1), dim=0)  # Eq. 20, (N,)
+        if self.training:
+            u = torch.rand(log_s.shape, generator=generator, device=log_s.device).clamp(1e-9, 1 - 1e-9)
+            z = (log_s - torch.log(-torch.log(u))) / tau  # Eq. 21
+            idx = torch.sort(torch.topk(z, m).indices).values
+            y = torch.softmax(z, dim=0)[idx]
+            out = feat[idx] * (y / y.detach())[:, None]  # value unchanged, gradient to the scores
+        else:
+            idx = torch.sort(torch.topk(log_s, m).indices).values  # Eq. 22 without noise
+            out = feat[idx]
+        return xyz[idx], out, idx
+
+
+class GlobalAttention(nn.Module):
+    """Non-local self-attention on the bottleneck (Section III-B5): M_out = S M_in + M_in.
+
+    ``norm="row"`` (default) normalises each row of M1 M2^T with a softmax (standard non-local
+    block); ``norm="global"`` normalises over the whole matrix as Eq. 15 literally does (its
+    output shrinks as 1/N, so it is kept as an option only).
+    """
+
+    def __init__(self, c: int, c_mid: int = 32, norm: str = "row") -> None:
+        super().__init__()
+        self.theta = nn.Linear(c, c_mid, bias=False)
+        self.phi = nn.Linear(c, c_mid, bias=False)
+        self.norm = norm
+
+    def forward(self, m_in: torch.Tensor) -> torch.Tensor:
+        scores = self.theta(m_in) @ self.phi(m_in).T / math.sqrt(self.theta.out_features)  # (N, N)
+        if self.norm == "global":
+            s = torch.softmax(scores.flatten(), dim=0).view_as(scores)
+        else:
+            s = torch.softmax(scores, dim=-1)
+        return s @ m_in + m_in

@@ -1,0 +1,223 @@
+"""``fgcloud train``: crops of labelled files, augmentation, Adam, per-epoch validation, checkpoints.
+
+A step takes one crop (the ``crop_points`` points nearest in xy to a random centre of a random
+training file, as RandLA-Net/KPConv do), augments it (rotation about z, or all axes; scaling in
+[0.85, 1.15]; jitter), prepares the network input on the CPU and takes one Adam step. The
+Gumbel temperature anneals from tau_start to tau_end over the run. Validation runs every
+epoch through the same tiled inference path as ``segment`` and ``evaluate``.
+
+Checkpoints (``last.pt``, ``best.pt``) hold the weights, the model config, the class map, the
+resolved training config, the optimiser state and the metrics: training resumes from
+``last.pt`` and a checkpoint is a complete, self-describing model file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import tomllib
+
+from fgcloud.errors import OptionError
+from fgcloud.inference.predict import DEFAULT_CLASS_MAP, ClassMap
+from fgcloud.io import open_cloud
+from fgcloud.tiling.tiled import BLOCK_DTYPE, metric_factors, to_block
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    train: tuple[str, ...]
+    val: tuple[str, ...] = ()
+    model: str = "fgnet-v0"
+    model_overrides: dict = field(default_factory=dict)
+    class_map: dict = field(default_factory=lambda: DEFAULT_CLASS_MAP.to_dict())
+    epochs: int = 10
+    steps_per_epoch: int = 100
+    crop_points: int = 16_384
+    lr: float = 2e-3
+    lr_final: float = 1e-4
+    weight_decay: float = 0.0
+    rotation: str = "z"  # or "all" (the paper's all-axes rotation)
+    scale: tuple[float, float] = (0.85, 1.15)
+    jitter: float = 0.01
+    label_fraction: float = 1.0
+    seed: int = 0
+    threads: int = 0  # torch threads; 0 = torch's default
+    out_dir: str = "runs/train"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
+    """Read a TOML training config; relative data paths are relative to the config file."""
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise OptionError(f"{path}: cannot read training config ({exc})") from None
+    data = raw.get("data", {})
+    base = path.parent
+
+    def paths(key):
+        return tuple(str((base / p).resolve()) if not Path(p).is_absolute() else p for p in data.get(key, []))
+
+    kw = dict(raw.get("train", {}))
+    if "scale" in kw:
+        kw["scale"] = tuple(kw["scale"])
+    model = raw.get("model", {})
+    classes = raw.get("classes")
+    try:
+        cfg = TrainConfig(train=paths("train"), val=paths("val"), model=model.get("name", "fgnet-v0"),
+                          model_overrides={k: (tuple(v) if isinstance(v, list) else v)
+                                           for k, v in model.items() if k != "name"},
+                          class_map=classes or DEFAULT_CLASS_MAP.to_dict(), **kw)
+    except TypeError as exc:
+        raise OptionError(f"{path}: unknown training option ({exc})") from None
+    if not Path(cfg.out_dir).is_absolute():  # like the data paths: relative to the config file
+        cfg = replace(cfg, out_dir=str((base / cfg.out_dir).resolve()))
+    if overrides:
+        cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    if not cfg.train:
+        raise OptionError(f"{path}: [data] train lists no files")
+    if not 0 < cfg.label_fraction <= 1:
+        raise OptionError(f"--label-fraction must be in (0, 1] (got {cfg.label_fraction})")
+    return cfg
+
+
+@dataclass
+class LabelledCloud:
+    """A whole labelled file in memory (training files are small), as BLOCK_DTYPE + model labels."""
+
+    name: str
+    block: np.ndarray
+    labels: np.ndarray
+
+
+def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, seed: int = 0) -> LabelledCloud:
+    cloud = open_cloud(path)
+    factors = metric_factors(cloud)
+    parts, labels = [], []
+    origin = np.floor(np.asarray(cloud.header.mins) * np.array([factors[0], factors[0], factors[1]]))
+    start = 0
+    for rec in cloud.chunks():
+        parts.append(to_block(rec, factors, origin, start))
+        labels.append(class_map.to_model(np.asarray(rec.classification)))
+        start += len(rec)
+    block = np.concatenate(parts) if parts else np.empty(0, BLOCK_DTYPE)
+    lab = np.concatenate(labels) if labels else np.empty(0, np.int64)
+    if label_fraction < 1.0:  # weak supervision: only a random fraction of the labels is seen
+        rng = np.random.default_rng(seed)
+        hidden = rng.random(len(lab)) >= label_fraction
+        lab = np.where(hidden, -1, lab)
+    return LabelledCloud(cloud.name, block, lab)
+
+
+def random_crop(cloud: LabelledCloud, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` points nearest in xy to a random labelled point (all points if fewer)."""
+    if len(cloud.block) <= n:
+        return cloud.block.copy(), cloud.labels.copy()
+    valid = np.flatnonzero(cloud.labels >= 0)
+    c = cloud.block[rng.choice(valid) if len(valid) else rng.integers(len(cloud.block))]
+    d2 = (cloud.block["x"] - c["x"]) ** 2 + (cloud.block["y"] - c["y"]) ** 2
+    sel = np.sort(np.argpartition(d2, n)[:n])
+    return cloud.block[sel].copy(), cloud.labels[sel].copy()
+
+
+def augment(block: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
+    xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
+    xyz -= xyz.mean(axis=0)
+    if cfg.rotation == "all":
+        q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        rot = q * np.sign(np.linalg.det(q))
+    else:
+        a = rng.uniform(0, 2 * math.pi)
+        rot = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    xyz = xyz @ rot.T * rng.uniform(*cfg.scale) + rng.normal(0, cfg.jitter, size=xyz.shape)
+    out = block.copy()
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return out
+
+
+def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
+          log: Callable[[str], None] = print) -> dict:
+    """Run a training; returns the final metrics. Writes checkpoints to ``cfg.out_dir``."""
+    import torch
+
+    from fgcloud.evaluation.metrics import evaluate_clouds
+    from fgcloud.models.fgnet import create_model
+    from fgcloud.models.inputs import prepare, to_tensors
+    from fgcloud.models.losses import fgnet_loss
+    from fgcloud.models.weights import load_checkpoint, save_checkpoint
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    class_map = ClassMap.from_dict(cfg.class_map)
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = create_model(cfg.model, num_classes=len(class_map.names), **cfg.model_overrides)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_epoch, best, history = 0, -1.0, []
+    if resume and (out_dir / "last.pt").exists():
+        state = torch.load(out_dir / "last.pt", map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_epoch, best, history = state["epoch"] + 1, state.get("best", -1.0), state.get("history", [])
+        rng = np.random.default_rng(cfg.seed + start_epoch)
+        log(f"resumed from {out_dir / 'last.pt'} at epoch {start_epoch}")
+    elif init:
+        load_checkpoint(init, model, strict_head=False)
+        log(f"initialised from {init}")
+    clouds = [load_labelled(p, class_map, cfg.label_fraction, cfg.seed) for p in cfg.train]
+    weights = np.array([len(c.block) for c in clouds], dtype=np.float64)
+    weights /= weights.sum()
+    total_steps = cfg.epochs * cfg.steps_per_epoch
+    gen = torch.Generator().manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    for epoch in range(start_epoch, cfg.epochs):
+        model.train()
+        losses = []
+        for step in range(cfg.steps_per_epoch):
+            g = epoch * cfg.steps_per_epoch + step
+            frac = g / max(total_steps - 1, 1)
+            lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))  # cosine
+            for group in opt.param_groups:
+                group["lr"] = lr
+            tau = model.cfg.tau_start * (model.cfg.tau_end / model.cfg.tau_start) ** frac  # 1.0 -> 0.05
+            cloud = clouds[rng.choice(len(clouds), p=weights)]
+            block, labels = random_crop(cloud, cfg.crop_points, rng)
+            if (labels >= 0).sum() == 0:
+                continue
+            block = augment(block, cfg, rng)
+            batch = to_tensors(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, labels,
+                                       seed=int(rng.integers(1 << 31))))
+            out = model(batch, tau=tau, generator=gen)
+            loss, parts = fgnet_loss(out, batch["labels"], model.cfg)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            losses.append(parts["total"])
+        metrics = {"epoch": epoch, "loss": float(np.mean(losses)) if losses else float("nan"),
+                   "lr": lr, "tau": tau, "seconds": time.perf_counter() - t0}
+        if cfg.val:
+            model.eval()
+            res = evaluate_clouds(model, class_map, [open_cloud(p) for p in cfg.val])
+            metrics.update({"val_miou": res["miou"], "val_oa": res["oa"], "val_per_class": res["per_class"]})
+        history.append(metrics)
+        score = metrics.get("val_miou", -metrics["loss"])
+        meta = {"train_config": cfg.to_dict(), "history": history, "epoch": epoch, "best": max(best, score)}
+        save_checkpoint(out_dir / "last.pt", model, class_map, meta, optimizer=opt)
+        if score > best:
+            best = score
+            save_checkpoint(out_dir / "best.pt", model, class_map, meta)
+        log(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items()
+                        if k != "val_per_class"}))
+    (out_dir / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    return {"history": history, "best": best}

@@ -1,0 +1,91 @@
+"""The streaming segment engine: every point kept in order with its attributes, deterministic,
+tile-size agreement, options, and no partial output."""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.inference.segment import SegmentRun, run_segment
+from fgcloud.io import open_cloud
+from tests.conftest import SAMPLE, shared
+
+runner = CliRunner()
+
+
+def segment(tmp_path, weights, name="o.laz", src=SAMPLE, **kw):
+    out = tmp_path / name
+    run = SegmentRun(weights=str(weights), device="cpu", force=True, **kw)
+    rep = run_segment([open_cloud(src)], str(out), run)
+    return rep, laspy.read(out)
+
+
+def test_points_order_and_attributes_kept(tmp_path, tiny_weights):
+    rep, las = segment(tmp_path, tiny_weights, tile_points=20_011)
+    src = laspy.read(SAMPLE)
+    assert len(las.points) == len(src.points) == rep.points
+    a, b = las.points.array, src.points.array
+    for name in a.dtype.names:
+        if name not in ("raw_classification", "classification"):
+            assert np.array_equal(a[name], b[name]), name
+    assert las.header.parse_crs() == src.header.parse_crs()
+    assert set(np.unique(las.classification)) <= {2, 3, 4, 5, 6, 9, 17}
+    assert rep.tiles >= 3 and set(rep.timings) >= {"read", "prepare", "network", "write", "total"}
+
+
+def test_deterministic_byte_identical(tmp_path, tiny_weights):
+    segment(tmp_path, tiny_weights, "a.laz", tile_points=30_000)
+    segment(tmp_path, tiny_weights, "b.laz", tile_points=30_000, workers=0)
+    assert (tmp_path / "a.laz").read_bytes() == (tmp_path / "b.laz").read_bytes()
+
+
+def test_two_tile_sizes_agree(tmp_path, tiny_weights):
+    _, a = segment(tmp_path, tiny_weights, "a.laz", tile_points=20_000, write="extra-dim")
+    _, b = segment(tmp_path, tiny_weights, "b.laz", tile_points=70_000, write="extra-dim")
+    agree = (np.asarray(a["pred_class"]) == np.asarray(b["pred_class"])).mean()
+    # a random network is far more sensitive than a trained one; the trained model's figure is in docs
+    assert agree > 0.6
+
+
+def test_write_modes_and_options(tmp_path, tiny_weights):
+    src = laspy.read(SAMPLE)
+    _, ext = segment(tmp_path, tiny_weights, "e.laz", write="extra-dim", probabilities=True)
+    assert np.array_equal(ext.classification, src.classification)
+    names = list(ext.point_format.extra_dimension_names)
+    assert names[:2] == ["pred_class", "confidence"] and "prob_ground" in names
+    probs = np.stack([np.asarray(ext[f"prob_{n}"]) for n in ("ground", "vegetation", "building", "water", "bridge")])
+    assert np.allclose(probs.sum(axis=0), 1, atol=0.01)
+    _, kept = segment(tmp_path, tiny_weights, "k.laz", keep_classes=(6,))
+    six = np.asarray(src.classification) == 6
+    assert (np.asarray(kept.classification)[six] == 6).all()
+    _, conf = segment(tmp_path, tiny_weights, "c.laz", min_confidence=1.0)
+    assert np.array_equal(conf.classification, src.classification)  # nothing is that confident
+
+
+def test_cli_segment_and_no_partial_output(tmp_path, tiny_weights):
+    out, rep = tmp_path / "s.laz", tmp_path / "r.json"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "-w", str(tiny_weights), "--device", "cpu",
+                              "--report", str(rep), "-q"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(rep.read_text())
+    assert set(report["seconds_per_1e5"]) >= {"read", "prepare", "network", "write", "total"}
+    bad = tmp_path / "bad.laz"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(bad), "-w", str(tmp_path / "nope.pt"), "-q"])
+    assert res.exit_code == 2 and "nope.pt" in res.stderr and not bad.exists()
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "-w", str(tiny_weights), "-q"])
+    assert res.exit_code == 2 and "--force" in res.stderr
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(bad), "-w", str(tiny_weights), "--device", "cuda"])
+    import torch
+
+    if not torch.cuda.is_available():
+        assert res.exit_code == 2 and "CUDA" in res.stderr and not bad.exists()
+
+
+def test_feet_file_is_segmented_in_metres(tmp_path, tiny_weights):
+    src = shared("als/pdal/autzen_class.las")
+    rep, las = segment(tmp_path, tiny_weights, "autzen.las", src=src)
+    assert len(las.points) == 110_000 and rep.tiles == 1

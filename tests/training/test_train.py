@@ -1,0 +1,103 @@
+"""Training: a short real run writes self-describing, resumable checkpoints; fine-tuning remaps heads."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.errors import InputError, OptionError
+from fgcloud.inference.predict import DEFAULT_CLASS_MAP
+from fgcloud.models.fgnet import create_model
+from fgcloud.models.weights import load_checkpoint, load_model
+from fgcloud.training.trainer import load_config, load_labelled
+from tests.conftest import SAMPLE
+
+runner = CliRunner()
+
+
+def write_config(tmp_path, epochs=2, extra=""):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(f"""
+[data]
+train = ["{SAMPLE}"]
+val = ["{SAMPLE}"]
+[model]
+name = "fgnet-v0-small"
+[train]
+epochs = {epochs}
+steps_per_epoch = 2
+crop_points = 2048
+out_dir = "run"
+{extra}
+""")
+    return cfg
+
+
+def test_short_training_run_and_resume(tmp_path):
+    cfg = write_config(tmp_path)
+    res = runner.invoke(app, ["train", "--config", str(cfg)])
+    assert res.exit_code == 0, res.output
+    run = tmp_path / "run"
+    model, cmap, state = load_model(run / "last.pt")
+    assert cmap == DEFAULT_CLASS_MAP and state["epoch"] == 1 and len(state["history"]) == 2
+    assert state["train_config"]["crop_points"] == 2048 and "val_miou" in state["history"][-1]
+    assert model.cfg.dims == (8, 16, 32, 64, 128)
+    # resume continues after the last epoch
+    cfg3 = write_config(tmp_path, epochs=3)
+    res = runner.invoke(app, ["train", "--config", str(cfg3), "--resume"])
+    assert res.exit_code == 0 and "resumed" in res.stderr
+    assert len(load_model(run / "last.pt")[2]["history"]) == 3
+
+
+def test_label_fraction_hides_labels():
+    full = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP)
+    tenth = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP, label_fraction=0.1, seed=0)
+    seen = (tenth.labels >= 0).sum() / (full.labels >= 0).sum()
+    assert 0.08 < seen < 0.12
+    assert np.array_equal(tenth.labels[tenth.labels >= 0], full.labels[tenth.labels >= 0])
+
+
+def test_fine_tune_to_other_class_count(tmp_path):
+    from fgcloud.models.weights import save_checkpoint
+
+    src = create_model("fgnet-v0-small", num_classes=5)
+    save_checkpoint(tmp_path / "w.pt", src, DEFAULT_CLASS_MAP, {})
+    dst = create_model("fgnet-v0-small", num_classes=3)
+    load_checkpoint(tmp_path / "w.pt", dst, strict_head=False)
+    assert torch.equal(dst.stem[0].weight, src.stem[0].weight)
+    with pytest.raises(RuntimeError):
+        load_checkpoint(tmp_path / "w.pt", dst, strict_head=True)
+    with pytest.raises(InputError, match="not a readable fgcloud weights file"):
+        (tmp_path / "junk.pt").write_bytes(b"junk")
+        load_model(tmp_path / "junk.pt")
+
+
+def test_bad_config(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[data]\ntrain = []\n")
+    with pytest.raises(OptionError, match="no files"):
+        load_config(bad)
+    bad.write_text("[data]\ntrain=['x']\n[train]\nbogus = 1\n")
+    with pytest.raises(OptionError, match="unknown training option"):
+        load_config(bad)
+    res = runner.invoke(app, ["train", "--config", str(tmp_path / "none.toml")])
+    assert res.exit_code == 2
+
+
+def test_evaluate_cli_json(tmp_path):
+    from fgcloud.models.weights import save_checkpoint
+
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "w.pt", create_model("fgnet-v0-small"), DEFAULT_CLASS_MAP, {})
+    res = runner.invoke(app, ["evaluate", str(SAMPLE), "-w", str(tmp_path / "w.pt"), "--device", "cpu", "--json",
+                              "--plot", str(tmp_path / "cm.png")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert {"oa", "miou", "per_class", "confusion"} <= set(doc)
+    assert sum(map(sum, doc["confusion"])) == doc["points"] > 50_000
+    assert (tmp_path / "cm.png").stat().st_size > 1000
