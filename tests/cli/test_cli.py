@@ -114,10 +114,10 @@ def test_filter_bad_option_values(tmp_path):
         assert not (tmp_path / "o.laz").exists()
 
 
-def test_unbuilt_commands_fail_honestly():
+def test_model_commands_need_their_arguments():
     for cmd in ("segment", "train", "evaluate"):
         res = invoke(cmd)
-        assert res.exit_code == 2 and "not implemented" in res.stderr
+        assert res.exit_code == 2 and "Missing" in res.output
 
 
 def test_stdin_stdout_pipeline(tmp_path):

@@ -137,7 +137,9 @@ def test_registry():
 
 
 def test_tiny_overfit_on_real_ign_points():
-    """A few hundred real IGN points (ground/vegetation/building) reach > 95% training accuracy."""
+    """A few hundred real IGN points (ground/vegetation/building) reach > 95% training accuracy
+    (measured in training mode: with BatchNorm and a 600-point tile whose bottleneck holds a handful
+    of points, eval-mode running statistics are not meaningful)."""
     path = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
     block, cls = block_from(path)
     keep = np.isin(cls, [2, 5, 6])
@@ -152,13 +154,41 @@ def test_tiny_overfit_on_real_ign_points():
     model = FGNet(cfg)
     batch = to_tensors(prepare(block[sel], cfg.stages, cfg.k, cfg.ratio, labels))
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
-    for step in range(120):
-        model.train()
-        loss, _ = fgnet_loss(model(batch, tau=max(0.05, 1 - step / 100)), batch["labels"], cfg)
+    model.train()
+    for step in range(80):
+        out = model(batch, tau=max(0.05, 1 - step / 60))
+        loss, _ = fgnet_loss(out, batch["labels"], cfg)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    model.eval()
-    with torch.inference_mode():
-        acc = (model(batch)["logits"].argmax(1).numpy() == labels).mean()
+    acc = (out["logits"].argmax(1).detach().numpy() == labels).mean()
     assert acc > 0.95, acc
+
+
+def test_gumbel_sampler_is_finite_at_tiny_temperature():
+    """At tau = 0.05 the softmax of selected points underflows; the straight-through weight must not be 0/0."""
+    torch.manual_seed(0)
+    gss = GumbelSampler(16).train()
+    feat = torch.randn(5000, 16, requires_grad=True) * 20
+    _, out, idx = gss(torch.rand(5000, 3), feat, 2000, tau=0.05, generator=torch.Generator().manual_seed(1))
+    out.sum().backward()
+    assert torch.isfinite(out).all() and torch.isfinite(gss.score[1].weight.grad).all()
+    assert torch.allclose(out.detach(), feat.detach()[idx])  # the weight is exactly 1 in value
+
+
+def test_merge_offsets_every_index(tile):
+    from fgcloud.models.inputs import merge
+
+    block, labels = tile
+    parts = [prepare(block[s : s + 1000], 4, 8, 4, labels[s : s + 1000]) for s in (0, 1000, 2000)]
+    m = merge(parts)
+    n1 = [len(x) for x in parts[0].xyz]
+    for lvl in range(4):
+        assert len(m.xyz[lvl]) == sum(len(p.xyz[lvl]) for p in parts)
+        np.testing.assert_array_equal(m.neighbors[lvl][n1[lvl]: n1[lvl] + len(parts[1].xyz[lvl])] - n1[lvl],
+                                      parts[1].neighbors[lvl])
+    for lvl in range(3):
+        np.testing.assert_array_equal(m.up[lvl][n1[lvl]: n1[lvl] + len(parts[1].xyz[lvl])] - n1[lvl + 1], parts[1].up[lvl])
+        np.testing.assert_array_equal(m.pool[lvl][n1[lvl + 1]: n1[lvl + 1] + len(parts[1].xyz[lvl + 1])] - n1[lvl],
+                                      parts[1].pool[lvl])
+    np.testing.assert_array_equal(m.labels[2], np.concatenate([p.labels[2] for p in parts]))

@@ -47,18 +47,11 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, tile_points: int = 50
     cm = np.zeros((n, n), dtype=np.int64)
     predictor = Predictor(model, class_map, device)
     for cloud in clouds:
-        workdir = workdir_for(None)
-        tiled = TiledCloud.build([cloud], workdir, tile_points=tile_points, halo=halo)
-        try:
+        with TiledCloud.build([cloud], workdir_for(None), tile_points=tile_points, halo=halo) as tiled:
             pred = np.zeros(tiled.n_points, dtype=np.int64)
             for index, probs in predict_tiles(predictor, tiled.tiles, workers=workers):
                 pred[index] = probs.argmax(axis=1)
             truth = np.concatenate([class_map.to_model(np.asarray(r.classification))
                                     for _, r in tiled.stores[0].chunks(1 << 20)]) if tiled.n_points else np.zeros(0, np.int64)
             cm += confusion(truth, pred, n)
-        finally:
-            tiled.cleanup()
-            for p in workdir.glob("*"):
-                p.unlink()
-            workdir.rmdir()
     return scores(cm, class_map.names)

@@ -174,10 +174,7 @@ def run_filter(
         report.timings = timings
         return report
     finally:
-        tiled.cleanup()
-        for p in Path(workdir).glob("*"):
-            p.unlink(missing_ok=True)
-        Path(workdir).rmdir()
+        tiled.close()
 
 
 def _check_outputs(clouds: list[PointCloud], output: str, run: FilterRun) -> None:

@@ -177,10 +177,7 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
         report.outputs = output_targets(tiled, output)
         return report
     finally:
-        tiled.cleanup()
-        for p in Path(workdir).glob("*"):
-            p.unlink(missing_ok=True)
-        Path(workdir).rmdir()
+        tiled.close()
 
 
 def _split_vegetation(tiled: TiledCloud, pred: np.ndarray, code: np.ndarray, veg: int, ground: int) -> None:

@@ -41,7 +41,7 @@ class FGNetConfig:
     gcm_mode: str = "factorized"
     deform: bool = True
     attention_norm: str = "row"
-    norm: str = "layer"  # "batch" for BatchNorm (see nn.layers.Mlp)
+    norm: str = "batch"  # "layer" or "none" (see nn.layers.Mlp)
     stage_weights: tuple[float, ...] = ()  # alpha_h; empty = 1 / stages each
     fused_weight: float = 1.0  # beta
     kernel_loss_weight: float = 0.1

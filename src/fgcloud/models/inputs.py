@@ -101,3 +101,31 @@ def to_tensors(p: Prepared, device: str = "cpu") -> dict:
         "features": t(p.features, torch.float32),
         "labels": [t(x, torch.long) for x in p.labels] if p.labels is not None else None,
     }
+
+
+def merge(parts: list[Prepared]) -> Prepared:
+    """Several prepared crops as one input (indices offset per level): a batch for BatchNorm.
+
+    The per-level point sets are concatenated, so GSS and the global attention see the crops'
+    bottleneck points together; per-point layers are unaffected.
+    """
+    if len(parts) == 1:
+        return parts[0]
+    levels = len(parts[0].xyz)
+    off = [np.cumsum([0] + [len(p.xyz[lvl]) for p in parts[:-1]]) for lvl in range(levels)]
+
+    def cat_idx(get, lvl_of_values):
+        return [np.concatenate([get(p)[lvl] + off[lvl_of_values(lvl)][i] for i, p in enumerate(parts)])
+                for lvl in range(len(get(parts[0])))]
+
+    return Prepared(
+        xyz=[np.concatenate([p.xyz[lvl] for p in parts]) for lvl in range(levels)],
+        neighbors=cat_idx(lambda p: p.neighbors, lambda lvl: lvl),
+        pool=cat_idx(lambda p: p.pool, lambda lvl: lvl),
+        up=cat_idx(lambda p: p.up, lambda lvl: lvl + 1),
+        sub=cat_idx(lambda p: p.sub, lambda lvl: lvl),
+        radius=[float(np.mean([p.radius[lvl] for p in parts])) for lvl in range(len(parts[0].radius))],
+        features=np.concatenate([p.features for p in parts]),
+        labels=[np.concatenate([p.labels[lvl] for p in parts]) for lvl in range(levels)]
+        if parts[0].labels is not None else None,
+    )

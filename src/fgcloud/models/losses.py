@@ -36,14 +36,15 @@ def kernel_losses(kernel: torch.Tensor, rel: torch.Tensor, m_sigma2: float = 0.5
     return {"fit": fit, "rep1": rep1, "rep2": rep2}
 
 
-def fgnet_loss(out: dict, labels: list[torch.Tensor], cfg: FGNetConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """Total loss and its parts (as floats for logging)."""
+def fgnet_loss(out: dict, labels: list[torch.Tensor], cfg: FGNetConfig,
+               class_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss and its parts (as floats for logging); ``class_weights`` (C,) weight the CE terms."""
     h = cfg.stages
     alpha = cfg.stage_weights or tuple([1.0 / h] * h)
     parts: dict[str, torch.Tensor] = {}
-    l1 = cfg.fused_weight * _ce(out["logits"], labels[0])
+    l1 = cfg.fused_weight * _ce(out["logits"], labels[0], class_weights)
     for level, logits in enumerate(out["stage_logits"]):
-        l1 = l1 + alpha[level] * _ce(logits, labels[level])
+        l1 = l1 + alpha[level] * _ce(logits, labels[level], class_weights)
     parts["l1"] = l1
     total = l1
     if cfg.use_context_loss and out["scene_logits"] is not None:
@@ -62,7 +63,7 @@ def fgnet_loss(out: dict, labels: list[torch.Tensor], cfg: FGNetConfig) -> tuple
     return total, {k: float(v.detach()) for k, v in parts.items()} | {"total": float(total.detach())}
 
 
-def _ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def _ce(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     if (target != IGNORE).sum() == 0:
         return logits.sum() * 0.0
-    return F.cross_entropy(logits, target, ignore_index=IGNORE)
+    return F.cross_entropy(logits, target, weight=weight, ignore_index=IGNORE)

@@ -200,10 +200,7 @@ def run_sample(clouds: list[PointCloud], output: str, cfg: SampleConfig, *, jobs
         report.timings = timings
         return report
     finally:
-        tiled.cleanup()
-        for p in Path(workdir).glob("*"):
-            p.unlink(missing_ok=True)
-        Path(workdir).rmdir()
+        tiled.close()
 
 
 def ids_radius(density_per_m2: float) -> float:

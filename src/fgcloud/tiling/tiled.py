@@ -306,6 +306,19 @@ class TiledCloud:
         np.cumsum(np.bincount(cells, minlength=grid.nx * grid.ny), out=ptr[1:])
         return ptr, tiles[order]
 
+    def close(self) -> None:
+        """Remove the working folder with every spill, cache and result-column file in it."""
+        import shutil
+
+        self.cleanup()
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+    def __enter__(self) -> TiledCloud:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def cleanup(self) -> None:
         """Remove the spill and cache files."""
         for tile in self.tiles:

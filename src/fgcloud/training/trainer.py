@@ -39,6 +39,7 @@ class TrainConfig:
     epochs: int = 10
     steps_per_epoch: int = 100
     crop_points: int = 16_384
+    batch_crops: int = 1  # crops merged into one step (BatchNorm statistics over several places)
     lr: float = 2e-3
     lr_final: float = 1e-4
     weight_decay: float = 0.0
@@ -46,6 +47,8 @@ class TrainConfig:
     scale: tuple[float, float] = (0.85, 1.15)
     jitter: float = 0.01
     label_fraction: float = 1.0
+    file_sampling: str = "uniform"  # or "size": pick training files in proportion to their points
+    class_weights: str = "sqrt_inv"  # CE weights ~ 1/sqrt(class share), capped; or "none"
     seed: int = 0
     threads: int = 0  # torch threads; 0 = torch's default
     out_dir: str = "runs/train"
@@ -143,6 +146,37 @@ def augment(block: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np
     return out
 
 
+def recalibrate_batchnorm(model, clouds: list[LabelledCloud], cfg: TrainConfig, crops: int = 64,
+                          seed: int = 0) -> None:
+    """Re-estimate BatchNorm running statistics as plain averages over ``crops`` training crops.
+
+    During training the running statistics are an exponential average taken while the weights
+    move, and validation scores swung by +-0.1 mIoU from epoch to epoch; statistics recomputed
+    with the final weights (no augmentation) are what inference should use.
+    """
+    import torch
+
+    from fgcloud.models.inputs import prepare, to_tensors
+
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not bns:
+        return
+    rng = np.random.default_rng(seed)
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    with torch.no_grad():
+        for i in range(crops):
+            cloud = clouds[i % len(clouds)]
+            block, _ = random_crop(cloud, cfg.crop_points, rng)
+            model(to_tensors(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, seed=i)), tau=model.cfg.tau_end)
+    for m, mom in zip(bns, saved, strict=True):
+        m.momentum = mom
+    model.eval()
+
+
 def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
           log: Callable[[str], None] = print) -> dict:
     """Run a training; returns the final metrics. Writes checkpoints to ``cfg.out_dir``."""
@@ -150,7 +184,7 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
 
     from fgcloud.evaluation.metrics import evaluate_clouds
     from fgcloud.models.fgnet import create_model
-    from fgcloud.models.inputs import prepare, to_tensors
+    from fgcloud.models.inputs import merge, prepare, to_tensors
     from fgcloud.models.losses import fgnet_loss
     from fgcloud.models.weights import load_checkpoint, save_checkpoint
 
@@ -175,14 +209,25 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
         load_checkpoint(init, model, strict_head=False)
         log(f"initialised from {init}")
     clouds = [load_labelled(p, class_map, cfg.label_fraction, cfg.seed) for p in cfg.train]
-    weights = np.array([len(c.block) for c in clouds], dtype=np.float64)
+    weights = np.array([len(c.block) if cfg.file_sampling == "size" else 1.0 for c in clouds], dtype=np.float64)
     weights /= weights.sum()
+    class_w = None
+    if cfg.class_weights == "sqrt_inv":
+        freq = np.bincount(np.concatenate([c.labels[c.labels >= 0] for c in clouds]),
+                           minlength=len(class_map.names)).astype(np.float64)
+        # 1/sqrt(share), softened (+1%) and capped at 3x the smallest: rare classes (bridge: 0.03% of
+        # the points) must not dominate the loss
+        share = freq / max(freq.sum(), 1)
+        w = 1.0 / np.sqrt(share + 0.01)
+        w = np.where(freq > 0, np.minimum(w, 3 * w[freq > 0].min()), 0.0)
+        class_w = torch.tensor(w / (w[freq > 0].mean()), dtype=torch.float32)
+        log("class weights: " + ", ".join(f"{n} {v:.2f}" for n, v in zip(class_map.names, class_w.tolist(), strict=True)))
     total_steps = cfg.epochs * cfg.steps_per_epoch
     gen = torch.Generator().manual_seed(cfg.seed)
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
-        losses = []
+        losses, skipped = [], 0
         for step in range(cfg.steps_per_epoch):
             g = epoch * cfg.steps_per_epoch + step
             frac = g / max(total_steps - 1, 1)
@@ -190,22 +235,30 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
             for group in opt.param_groups:
                 group["lr"] = lr
             tau = model.cfg.tau_start * (model.cfg.tau_end / model.cfg.tau_start) ** frac  # 1.0 -> 0.05
-            cloud = clouds[rng.choice(len(clouds), p=weights)]
-            block, labels = random_crop(cloud, cfg.crop_points, rng)
-            if (labels >= 0).sum() == 0:
+            crops = []
+            for _ in range(cfg.batch_crops):
+                cloud = clouds[rng.choice(len(clouds), p=weights)]
+                block, labels = random_crop(cloud, cfg.crop_points, rng)
+                if (labels >= 0).sum() == 0:
+                    continue
+                block = augment(block, cfg, rng)
+                crops.append(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, labels,
+                                     seed=int(rng.integers(1 << 31))))
+            if not crops:
                 continue
-            block = augment(block, cfg, rng)
-            batch = to_tensors(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, labels,
-                                       seed=int(rng.integers(1 << 31))))
+            batch = to_tensors(merge(crops))
             out = model(batch, tau=tau, generator=gen)
-            loss, parts = fgnet_loss(out, batch["labels"], model.cfg)
+            loss, parts = fgnet_loss(out, batch["labels"], model.cfg, class_w)
+            if not torch.isfinite(loss):  # never let one bad crop poison the weights
+                skipped += 1
+                continue
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             opt.step()
             losses.append(parts["total"])
         metrics = {"epoch": epoch, "loss": float(np.mean(losses)) if losses else float("nan"),
-                   "lr": lr, "tau": tau, "seconds": time.perf_counter() - t0}
+                   "lr": lr, "tau": tau, "seconds": time.perf_counter() - t0, "skipped_steps": skipped}
         if cfg.val:
             model.eval()
             res = evaluate_clouds(model, class_map, [open_cloud(p) for p in cfg.val])
@@ -219,5 +272,18 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
             save_checkpoint(out_dir / "best.pt", model, class_map, meta)
         log(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items()
                         if k != "val_per_class"}))
+    # final model: last weights with BatchNorm statistics recomputed, kept if it validates better
+    recalibrate_batchnorm(model, clouds, cfg, seed=cfg.seed)
+    final = {"epoch": cfg.epochs - 1, "recalibrated": True}
+    if cfg.val:
+        res = evaluate_clouds(model, class_map, [open_cloud(p) for p in cfg.val])
+        final.update({"val_miou": res["miou"], "val_oa": res["oa"], "val_per_class": res["per_class"]})
+    meta = {"train_config": cfg.to_dict(), "history": history, "final": final, "epoch": cfg.epochs - 1, "best": best}
+    save_checkpoint(out_dir / "final.pt", model, class_map, meta)
+    log(json.dumps({"final (BatchNorm recalibrated)": {k: (round(v, 4) if isinstance(v, float) else v)
+                                                       for k, v in final.items() if k != "val_per_class"}}))
+    if final.get("val_miou", -1) > best:
+        save_checkpoint(out_dir / "best.pt", model, class_map, meta)
+        best = final["val_miou"]
     (out_dir / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     return {"history": history, "best": best}
