@@ -2,8 +2,9 @@
 
 Reading of the paper (Section III-A, Algorithm 1, Eqs. 1-2), written out in docs/filter.md:
 
-* For each point p_i, the neighbours within radius r (capped at the ``k`` nearest) give the
-  count N^r_i and the distances d_ij (the point itself excluded).
+* For each point p_i, the neighbours within radius r (capped at the ``k`` nearest, ties broken
+  by z) give the count N^r_i and the distances d_ij (the point itself excluded; a neighbour is
+  a point with float32 squared distance <= r^2).
 * Test 1 (isolation): N^r_i <= Omega  ->  noise.
 * Test 2 (Gaussian): for the other points, d_i = mean_j d_ij. With ``statistic="point"``
   (default) mu and sigma are the mean and standard deviation of d_i over all non-isolated
@@ -24,7 +25,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.neighbors import as_search_coords, radius_knn
+from fgcloud.gridsearch import radius_stats
+from fgcloud.neighbors import as_search_coords
 
 #: codes of ``classify``
 KEPT, ISOLATED, GAUSSIAN = 0, 1, 2
@@ -86,19 +88,18 @@ def local_statistics(core_xyz: np.ndarray, halo_xyz: np.ndarray, cfg: FilterConf
     """Neighbour counts and distances of the core points, searched among core + halo.
 
     core_xyz, halo_xyz : (n, 3), (h, 3) float64 metres, relative to the cloud origin.
+    One compiled pass (``fgcloud.gridsearch.radius_stats``) gives the count, the sums of the
+    distances and of their squares, and the sum of the neighbours' z; nothing of size n x k is
+    materialised.
     """
+    n = len(core_xyz)
     data = as_search_coords(*np.concatenate([core_xyz, halo_xyz]).T)
-    nb = radius_knn(data, data[: len(core_xyz)], cfg.k, cfg.radius, exclude_self=True)
-    found = nb.index >= 0
-    d = np.where(found, nb.distance, np.float32(0))  # (n, k) float32
-    count = nb.count
-    s1 = d.sum(axis=1, dtype=np.float64)
-    s2 = np.einsum("ij,ij->i", d, d, dtype=np.float64) if cfg.statistic == "pair" else np.zeros(len(d))
-    z = np.append(data[:, 2], np.float32(0)).astype(np.float64)  # index -1 reads the appended 0
-    zn = z[nb.index].sum(axis=1)
+    count, s1, s2, sz = radius_stats(data, n, cfg.k, cfg.radius)
+    if cfg.statistic != "pair":
+        s2 = np.zeros(n)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s1 / count
-        dz = (z[: len(core_xyz)] - zn / count).astype(np.float32)
+        dz = (data[:n, 2].astype(np.float64) - sz / count).astype(np.float32)
     return LocalStats(count, mean, s2, dz)
 
 

@@ -44,8 +44,18 @@ def map_tiles(job: Callable[[Tile], R], tiles: Sequence[Tile], n_jobs: int = 1) 
         return
     from joblib import Parallel, delayed
 
-    parallel = Parallel(n_jobs=min(n_jobs, len(tiles)), return_as="generator", backend="loky")
-    yield from parallel(delayed(job)(tile) for tile in tiles)
+    workers = min(n_jobs, len(tiles))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    parallel = Parallel(n_jobs=workers, return_as="generator", backend="loky")
+    yield from parallel(delayed(_in_worker)(job, tile, threads) for tile in tiles)
+
+
+def _in_worker(job: Callable[[Tile], R], tile: Tile, threads: int) -> R:
+    """Run ``job`` in a worker process with its share of the cores for the compiled kernels."""
+    import numba
+
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    return job(tile)
 
 
 class PointColumns:
