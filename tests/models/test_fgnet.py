@@ -11,7 +11,7 @@ import torch
 
 from fgcloud.errors import RegistryError
 from fgcloud.models.fgnet import FGNet, FGNetConfig, create_model
-from fgcloud.models.inputs import FEATURES, prepare, to_tensors
+from fgcloud.models.inputs import FEATURE_SETS, prepare, to_tensors
 from fgcloud.models.losses import fgnet_loss
 from fgcloud.nn.layers import ConvSpec, FGConv, GlobalAttention, GumbelSampler, ResidualBlock
 from tests.conftest import FIXTURES, shared
@@ -54,6 +54,22 @@ def test_layer_shapes():
     assert GlobalAttention(c)(feat).shape == (n, c)
 
 
+def test_closed_form_gcm_equals_the_literal_computation():
+    """The factorised GCM's reductions in closed form give the numbers of materialising F2."""
+    torch.manual_seed(0)
+    n, k, c = 400, 8, 6
+    xyz, feat = torch.rand(n, 3), torch.randn(n, c)
+    nbr = torch.randint(0, n, (n, k))
+    conv = FGConv(c, 12, ConvSpec(k=k, kernel_points=5)).eval()
+    with torch.no_grad():  # non-trivial deformations and biases
+        for prm in conv.parameters():
+            prm.add_(0.3 * torch.randn_like(prm))
+    fast = conv(xyz, feat, nbr, 0.3)[0]
+    conv.closed_form = False
+    slow = conv(xyz, feat, nbr, 0.3)[0]
+    torch.testing.assert_close(fast, slow, rtol=1e-4, atol=1e-5)
+
+
 def test_forward_shapes(tile):
     block, labels = tile
     p = prepare(block, TINY.stages, TINY.k, TINY.ratio, labels)
@@ -63,7 +79,7 @@ def test_forward_shapes(tile):
     assert out["logits"].shape == (len(block), 3)
     assert [s.shape[0] for s in out["stage_logits"]] == [len(x) for x in p.xyz]
     assert out["scene_logits"].shape == (3,)
-    assert p.features.shape == (len(block), len(FEATURES))
+    assert p.features.shape == (len(block), len(FEATURE_SETS[TINY.feature_set]))
 
 
 def test_gradients_reach_every_parameter(tile):

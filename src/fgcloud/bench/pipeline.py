@@ -89,6 +89,7 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
             from fgcloud.tiling.tiled import TiledCloud, workdir_for
 
             tiled = TiledCloud.build([cloud], workdir_for(tmp), tile_points=tile_points, halo=10.0)
+            predictor.intensity_scale = tiled.intensity_scale()
             blocks = [np.concatenate(t.load()) for t in tiled.tiles]
             cores = [t.n_core for t in tiled.tiles]
             prepared = []

@@ -48,6 +48,7 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, tile_points: int = 50
     predictor = Predictor(model, class_map, device)
     for cloud in clouds:
         with TiledCloud.build([cloud], workdir_for(None), tile_points=tile_points, halo=halo) as tiled:
+            predictor.intensity_scale = tiled.intensity_scale()
             pred = np.zeros(tiled.n_points, dtype=np.int64)
             for index, probs in predict_tiles(predictor, tiled.tiles, workers=workers):
                 pred[index] = probs.argmax(axis=1)

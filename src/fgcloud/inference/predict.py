@@ -76,12 +76,15 @@ class Predictor:
     device: str = "cpu"
     seed: int = 0
     timings: dict = field(default_factory=lambda: {"prepare": 0.0, "network": 0.0})
+    #: the file's intensity scale (``TiledCloud.intensity_scale``) for feature set v2
+    intensity_scale: float | None = None
 
     def prepare_tile(self, core: np.ndarray, halo: np.ndarray) -> tuple[Prepared, int]:
         cfg = self.model.cfg
         block = np.concatenate([core, halo])
         t = time.perf_counter()
-        prepared = prepare(block, cfg.stages, cfg.k, cfg.ratio, seed=self.seed)
+        prepared = prepare(block, cfg.stages, cfg.k, cfg.ratio, seed=self.seed, feature_set=cfg.feature_set,
+                           scale=self.intensity_scale)
         self.timings["prepare"] += time.perf_counter() - t
         return prepared, len(core)
 

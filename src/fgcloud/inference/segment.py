@@ -105,6 +105,7 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
     try:
         t = time.perf_counter()
         tiled.decode(progress=progress)
+        predictor.intensity_scale = tiled.intensity_scale()
         timings["read"] = time.perf_counter() - t
         t = time.perf_counter()
         tiled.spill(run.tile_points, run.halo, progress=progress)

@@ -22,7 +22,8 @@ from fgcloud.nn.layers import ConvSpec, GlobalAttention, GumbelSampler, Mlp, Res
 class FGNetConfig:
     """Architecture and ablation switches; travels inside every checkpoint."""
 
-    in_features: int = 5
+    in_features: int = 5  # follows feature_set
+    feature_set: str = "v2"  # see models.inputs; checkpoints from before it existed are v1
     num_classes: int = 5
     stages: int = 5  # h
     dims: tuple[int, ...] = (16, 32, 64, 128, 256)
@@ -49,6 +50,11 @@ class FGNetConfig:
     tau_end: float = 0.05
 
     def __post_init__(self) -> None:
+        from fgcloud.models.inputs import FEATURE_SETS
+
+        if self.feature_set not in FEATURE_SETS:
+            raise ValueError(f"unknown feature set {self.feature_set!r} (known: {', '.join(FEATURE_SETS)})")
+        object.__setattr__(self, "in_features", len(FEATURE_SETS[self.feature_set]))
         if len(self.dims) != self.stages:
             object.__setattr__(self, "dims", _dims_for(self.stages, self.dims))
 
@@ -58,6 +64,7 @@ class FGNetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> FGNetConfig:
         d = dict(d)
+        d.setdefault("feature_set", "v1")
         for key in ("dims", "stage_weights"):
             if key in d:
                 d[key] = tuple(d[key])

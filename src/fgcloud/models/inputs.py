@@ -3,12 +3,23 @@
 ``prepare`` is what the streaming engine's worker threads run for tile k+1 while the network runs
 tile k; its result is plain numpy, turned into tensors by ``to_tensors`` on the compute device.
 
-Features (``FEATURES``), per point, computed from the tile alone:
+Two feature sets; a model's config names the one it was trained with (``feature_set``).
+
+``v1`` (the session-1 weights), per point, computed from the tile alone:
   intensity      intensity / (95th percentile of the tile's intensity + 1), clipped to [0, 4]
   return_ratio   return_number / number_of_returns (1 when unknown)
   num_returns    number_of_returns / 5, clipped to [0, 1.4]
   hag            height above the lowest point of its 10 m grid cell, / 10 m (a ground proxy)
   z              (z - 1st percentile of the tile's z) / 50 m
+
+``v2`` (default for new models): nothing depends on the tile's extent, so a core point gets the
+same features whatever the tiling (given a halo >= 10 m):
+  intensity      intensity / (95th percentile of the *file's* intensity + 1), clipped to [0, 4]
+  return_ratio, num_returns, hag   as v1 (the 10 m cells are aligned to the cloud origin)
+  linearity, planarity, scattering, verticality   eigen-features of the point's level-0 k-NN
+                 ((l1-l2)/l1, (l2-l3)/l1, l3/l1, 1 - |n_z|), what the classical baselines rely on
+  z_range        max - min z of the k-NN, / 1 m, clipped to [0, 4] (roughness: low vegetation)
+  above_nbr_min  z - min z of the k-NN, / 1 m, clipped to [0, 4]
 Coordinates enter the network as neighbour offsets only (translation invariant).
 """
 
@@ -21,17 +32,42 @@ import numpy as np
 from fgcloud.sampling.chain import build_chain
 
 FEATURES = ("intensity", "return_ratio", "num_returns", "hag", "z")
+FEATURE_SETS = {
+    "v1": FEATURES,
+    "v2": ("intensity", "return_ratio", "num_returns", "hag", "linearity", "planarity", "scattering",
+           "verticality", "z_range", "above_nbr_min"),
+}
 HAG_CELL = 10.0
 
 
-def point_features(block: np.ndarray) -> np.ndarray:
-    """(n, 5) float32 features of a BLOCK_DTYPE array (see the module docstring)."""
+def intensity_scale(intensity: np.ndarray | None = None, histogram: np.ndarray | None = None) -> float:
+    """95th percentile + 1 of a file's intensities, from the values or a 65536-bin histogram."""
+    if histogram is not None:
+        total = histogram.sum()
+        if total == 0:
+            return 1.0
+        return float(np.searchsorted(np.cumsum(histogram), 0.95 * total)) + 1.0
+    if intensity is None or len(intensity) == 0:
+        return 1.0
+    return float(np.percentile(intensity, 95)) + 1.0
+
+
+def point_features(block: np.ndarray, feature_set: str = "v1", neighbors: np.ndarray | None = None,
+                   scale: float | None = None) -> np.ndarray:
+    """(n, F) float32 features of a BLOCK_DTYPE array (see the module docstring).
+
+    ``v2`` needs the level-0 k-NN (``neighbors``, (n, k), self first) and takes the file's
+    intensity ``scale`` (the tile's own when None).
+    """
     n = len(block)
-    out = np.zeros((n, len(FEATURES)), dtype=np.float32)
+    names = FEATURE_SETS[feature_set]
+    out = np.zeros((n, len(names)), dtype=np.float32)
     if n == 0:
         return out
     inten = block["intensity"].astype(np.float32)
-    out[:, 0] = np.clip(inten / (np.percentile(inten, 95) + 1.0), 0, 4)
+    if feature_set == "v1" or scale is None:
+        scale = np.percentile(inten, 95) + 1.0
+    out[:, 0] = np.clip(inten / scale, 0, 4)
     rn = block["return_number"].astype(np.float32)
     nr = block["number_of_returns"].astype(np.float32)
     out[:, 1] = np.where(nr > 0, rn / np.maximum(nr, 1), 1.0)
@@ -44,7 +80,34 @@ def point_features(block: np.ndarray) -> np.ndarray:
     zmin = np.full(inv.max() + 1, np.inf)
     np.minimum.at(zmin, inv, z)
     out[:, 3] = ((z - zmin[inv]) / HAG_CELL).astype(np.float32)
-    out[:, 4] = ((z - np.percentile(z, 1)) / 50.0).astype(np.float32)
+    if feature_set == "v1":
+        out[:, 4] = ((z - np.percentile(z, 1)) / 50.0).astype(np.float32)
+        return out
+    if neighbors is None:
+        raise ValueError("feature set v2 needs the level-0 neighbours")
+    out[:, 4:] = _eigen_features(block, neighbors)
+    return out
+
+
+def _eigen_features(block: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
+    """(n, 6) linearity, planarity, scattering, verticality, z range, height above the k-NN's min."""
+    xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
+    out = np.empty((len(xyz), 6), dtype=np.float32)
+    for s in range(0, len(xyz), 1 << 17):  # chunks bound the (n, k, 3) temporary
+        nb = xyz[neighbors[s : s + (1 << 17)]]  # float64: relative coordinates, exact enough
+        centred = nb - nb.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", centred, centred) / nb.shape[1]
+        evals, evecs = np.linalg.eigh(cov)  # ascending
+        l3, l2, l1 = (np.maximum(evals[:, i], 0.0) for i in range(3))
+        l1 = np.maximum(l1, 1e-12)
+        zc = nb[:, :, 2]
+        o = out[s : s + len(nb)]
+        o[:, 0] = (l1 - l2) / l1
+        o[:, 1] = (l2 - l3) / l1
+        o[:, 2] = l3 / l1
+        o[:, 3] = 1.0 - np.abs(evecs[:, 2, 0])
+        o[:, 4] = np.clip(zc.max(axis=1) - zc.min(axis=1), 0, 4)
+        o[:, 5] = np.clip(xyz[s : s + len(nb), 2] - zc.min(axis=1), 0, 4)
     return out
 
 
@@ -67,7 +130,7 @@ class Prepared:
 
 
 def prepare(block: np.ndarray, stages: int, k: int, ratio: int, labels: np.ndarray | None = None,
-            seed: int = 0, method: str = "ids") -> Prepared:
+            seed: int = 0, method: str = "ids", feature_set: str = "v2", scale: float | None = None) -> Prepared:
     """Features, the IDS chain of ``stages - 1`` down-samplings and per-level labels of a tile."""
     xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
     xyz = (xyz - xyz.min(axis=0)).astype(np.float32) if len(xyz) else xyz.astype(np.float32)
@@ -83,7 +146,7 @@ def prepare(block: np.ndarray, stages: int, k: int, ratio: int, labels: np.ndarr
         for sub in chain.sub:
             per_level.append(per_level[-1][sub])
     return Prepared(chain.xyz, chain.neighbors[:stages], chain.pool, chain.up, chain.sub, radius[:stages],
-                    point_features(block), per_level)
+                    point_features(block, feature_set, chain.neighbors[0], scale), per_level)
 
 
 def to_tensors(p: Prepared, device: str = "cpu") -> dict:

@@ -10,6 +10,7 @@ Shapes: N points at the layer's level, K neighbours, C channels.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -123,6 +124,7 @@ class FGConv(nn.Module):
         if spec.use_ag:
             self.w2 = nn.Linear(f_int, 1, bias=False)  # Eq. 8: one attentive score per neighbour
         self.mlp = Mlp(f_int, c_out, norm=spec.norm)
+        self.closed_form = True  # factorised GCM reductions without materialising F2 (same numbers)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, radius: float):
         spec = self.spec
@@ -134,10 +136,17 @@ class FGConv(nn.Module):
         blocks: list[tuple[torch.Tensor, torch.Tensor | None]] = []  # (block (N,K,c), row weight (N,K) or None)
         kernel = None
         if spec.use_pfm:
-            pi = torch.cat([torch.zeros_like(xyz), feat], dim=-1)  # the centre's own vector (N, p)
-            g = F.cosine_similarity(pk, pi[:, None, :], dim=-1, eps=1e-6)  # Eq. 3, (N, K)
+            # Eq. 3: cosine between P_k and the centre's own vector p_i = [0, f_i], (N, K). p_i's xyz
+            # part is 0, so P_k . p_i = f_k . f_i and |P_k|^2 = |rel_k|^2 + |f_k|^2 (per-point norms
+            # gathered): the same value as F.cosine_similarity(pk, p_i, eps=1e-6), without (N, K, p) temporaries
+            eps = 1e-6
+            sq = (feat * feat).sum(-1)  # (N,)
+            dot = torch.bmm(pk[..., 3:], feat.unsqueeze(-1)).squeeze(-1)  # (N, K)
+            norm_k = ((rel * rel).sum(-1) + sq[nbr]).sqrt().clamp_min(eps)
+            g = dot / (norm_k * sq.sqrt().clamp_min(eps)[:, None])
             z = torch.softmax(self.w1(g), dim=-1)  # Eq. 4, (N, K)
             blocks += [(pk, z), (pk, None)]  # F1 = [P', P] with P' = z * P_k
+        f2_sum = None  # factorised GCM: its reductions in closed form (see _f2_weighted_sum)
         if spec.use_gcm:
             base = self.kernel[None]  # (1, Ns, 3)
             kernel = base + self.offset(feat).view(-1, base.shape[1], 3) if self.offset is not None else base
@@ -148,13 +157,21 @@ class FGConv(nn.Module):
             corr = torch.exp(-d2 / (spec.m_const * spec.sigma**2)) / base.shape[1]  # Eq. 6, (N, K, Ns)
             if spec.gcm_mode == "full":
                 f2 = (corr[..., :, None] * pk[..., None, :]).flatten(-2) @ self.w_ker  # Eq. 7, W per kernel point
+                blocks.append((f2, None))
+            elif not self.closed_form:  # the literal computation, kept as the reference in tests
+                blocks.append((self.kernel_gain(corr) * self.w_ker(pk), None))
             else:
-                f2 = self.kernel_gain(corr) * self.w_ker(pk)  # factorised Eq. 7, (N, K, c_mid)
-            blocks.append((f2, None))
+                # factorised Eq. 7: F2_k = (C_k A + a) * (P_k B), (N, K, c_mid). It is bilinear in
+                # (C_k, P_k), so every reduction over k below has a closed form on the (N, Ns, p)
+                # moments sum_k beta_k C_k P_k^T: F2 itself, the largest tensor of the layer, is never built.
+                f2_sum = functools.partial(self._f2_weighted_sum, corr, pk)
         if not blocks:
             blocks = [(pk, None)]
         # f^h = mean_k F^i_k (the paper sums; the mean keeps scales independent of K)
-        fh = torch.cat([_wsum(b, w, None) / b.shape[1] for b, w in blocks], dim=-1)  # (N, f_int)
+        parts = [_wsum(b, w, None) / b.shape[1] for b, w in blocks]
+        if f2_sum is not None:
+            parts.append(f2_sum(None))
+        fh = torch.cat(parts, dim=-1)  # (N, f_int)
         if spec.use_ag:
             weights = self.w2.weight[0]  # (f_int,)
             scores, start = 0, 0
@@ -162,12 +179,41 @@ class FGConv(nn.Module):
                 part = b @ weights[start : start + b.shape[-1]]  # (N, K)
                 scores = scores + (part * w if w is not None else part)
                 start += b.shape[-1]
+            if f2_sum is not None:
+                scores = scores + self._f2_scores(corr, pk, weights[start:])
             alpha = torch.softmax(scores, dim=1)  # (N, K): softmax over the neighbours
-            fa = torch.cat([_wsum(b, w, alpha) for b, w in blocks], dim=-1)  # f^a = sum_k alpha_k F^i_k
+            parts = [_wsum(b, w, alpha) for b, w in blocks]
+            if f2_sum is not None:
+                parts.append(f2_sum(alpha))
+            fa = torch.cat(parts, dim=-1)  # f^a = sum_k alpha_k F^i_k
             fb = fh + fa * fh  # f^c = f^a * f^h ; f^b = f^h + f^c
         else:
             fb = fh
         return self.mlp(fb), kernel, rel
+
+    def _f2_weighted_sum(self, corr: torch.Tensor, pk: torch.Tensor, beta: torch.Tensor | None) -> torch.Tensor:
+        """sum_k beta_k F2_k for the factorised GCM (beta = 1/K when None), without F2. (N, c_mid).
+
+        F2_k[c] = (sum_j C_kj A_jc + a_c)(sum_i P_ki B_ic), so
+        sum_k beta_k F2_k[c] = sum_ji T_ji A_jc B_ic + a_c (sum_k beta_k P_k) B[:, c],
+        T = sum_k beta_k C_k^T P_k, (N, Ns, p).
+        """
+        n, k, ns = corr.shape
+        cw = corr * (1.0 / k) if beta is None else corr * beta[..., None]
+        t = torch.bmm(cw.transpose(1, 2), pk)  # (N, Ns, p)
+        a_mat = self.kernel_gain.weight.t()  # (Ns, c_mid)
+        b_mat = self.w_ker.weight.t()  # (p, c_mid)
+        m = (a_mat[:, None, :] * b_mat[None, :, :]).reshape(ns * pk.shape[-1], -1)  # (Ns*p, c_mid)
+        p_sum = pk.sum(dim=1) * (1.0 / k) if beta is None else torch.bmm(beta.unsqueeze(1), pk).squeeze(1)
+        return t.flatten(1) @ m + self.kernel_gain.bias * (p_sum @ b_mat)
+
+    def _f2_scores(self, corr: torch.Tensor, pk: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """F2_k . w for every neighbour, without F2: C_k (A diag(w) B^T) P_k^T + P_k B (a * w). (N, K)."""
+        a_mat = self.kernel_gain.weight.t()  # (Ns, c_mid)
+        b_mat = self.w_ker.weight.t()  # (p, c_mid)
+        q = (a_mat * w) @ b_mat.t()  # (Ns, p)
+        u = b_mat @ (self.kernel_gain.bias * w)  # (p,)
+        return ((corr @ q) * pk).sum(-1) + pk @ u
 
 
 def _wsum(block: torch.Tensor, w: torch.Tensor | None, alpha: torch.Tensor | None) -> torch.Tensor:

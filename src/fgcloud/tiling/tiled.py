@@ -153,6 +153,7 @@ class TiledCloud:
         self.origin = np.floor(mins)
         self.grid = Grid.covering(mins - self.origin, maxs - self.origin)
         self.histogram = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
+        self.intensity_histogram = np.zeros(1 << 16, dtype=np.int64)
 
     @property
     def n_points(self) -> int:
@@ -189,6 +190,12 @@ class TiledCloud:
         self.halo = float(halo)
         self.tile_points = int(tile_points)
         self._spill(split_tiles(self.histogram, tile_points), chunk_points, progress)
+
+    def intensity_scale(self) -> float:
+        """95th percentile + 1 of the intensities of every decoded point (feature scaling)."""
+        from fgcloud.models.inputs import intensity_scale
+
+        return intensity_scale(histogram=self.intensity_histogram)
 
     def surface_density(self) -> float:
         """Points per m² over the occupied part of the cloud, from the histogram.
@@ -232,6 +239,7 @@ class TiledCloud:
                     self.histogram += np.bincount(
                         ix * self.grid.ny + iy, minlength=self.grid.nx * self.grid.ny
                     ).reshape(self.grid.nx, self.grid.ny)
+                    self.intensity_histogram += np.bincount(block["intensity"], minlength=1 << 16)
                     if progress:
                         progress("read", len(rec))
             finally:

@@ -26,6 +26,7 @@ import tomllib
 from fgcloud.errors import OptionError
 from fgcloud.inference.predict import DEFAULT_CLASS_MAP, ClassMap
 from fgcloud.io import open_cloud
+from fgcloud.models.inputs import intensity_scale
 from fgcloud.tiling.tiled import BLOCK_DTYPE, metric_factors, to_block
 
 
@@ -99,6 +100,7 @@ class LabelledCloud:
     name: str
     block: np.ndarray
     labels: np.ndarray
+    intensity_scale: float = 1.0  # the file's, as segment computes it (feature set v2)
 
 
 def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, seed: int = 0) -> LabelledCloud:
@@ -117,7 +119,7 @@ def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, s
         rng = np.random.default_rng(seed)
         hidden = rng.random(len(lab)) >= label_fraction
         lab = np.where(hidden, -1, lab)
-    return LabelledCloud(cloud.name, block, lab)
+    return LabelledCloud(cloud.name, block, lab, intensity_scale(block["intensity"]))
 
 
 def random_crop(cloud: LabelledCloud, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +173,9 @@ def recalibrate_batchnorm(model, clouds: list[LabelledCloud], cfg: TrainConfig, 
         for i in range(crops):
             cloud = clouds[i % len(clouds)]
             block, _ = random_crop(cloud, cfg.crop_points, rng)
-            model(to_tensors(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, seed=i)), tau=model.cfg.tau_end)
+            model(to_tensors(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, seed=i,
+                                     feature_set=model.cfg.feature_set, scale=cloud.intensity_scale)),
+                  tau=model.cfg.tau_end)
     for m, mom in zip(bns, saved, strict=True):
         m.momentum = mom
     model.eval()
@@ -243,7 +247,8 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
                     continue
                 block = augment(block, cfg, rng)
                 crops.append(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, labels,
-                                     seed=int(rng.integers(1 << 31))))
+                                     seed=int(rng.integers(1 << 31)), feature_set=model.cfg.feature_set,
+                                     scale=cloud.intensity_scale))
             if not crops:
                 continue
             batch = to_tensors(merge(crops))
