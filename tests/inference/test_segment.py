@@ -43,6 +43,18 @@ def test_deterministic_byte_identical(tmp_path, tiny_weights):
     assert (tmp_path / "a.laz").read_bytes() == (tmp_path / "b.laz").read_bytes()
 
 
+def test_batched_tiles_give_the_labels_of_tile_by_tile(tmp_path, tiny_weights):
+    """The GPU path's multi-tile batching (``--batch-points``), exercised on the CPU."""
+    rep_a, a = segment(tmp_path, tiny_weights, "a.laz", tile_points=15_000, batch_points=0, probabilities=True)
+    rep_b, b = segment(tmp_path, tiny_weights, "b.laz", tile_points=15_000, batch_points=10**7, probabilities=True)
+    assert rep_a.tiles >= 4
+    assert np.array_equal(np.asarray(a.classification), np.asarray(b.classification))
+    pa = np.stack([np.asarray(a[n]) for n in a.point_format.extra_dimension_names if n.startswith("prob")], 1)
+    pb = np.stack([np.asarray(b[n]) for n in b.point_format.extra_dimension_names if n.startswith("prob")], 1)
+    assert pa.shape[1] >= 2
+    np.testing.assert_allclose(pa, pb, atol=2e-3)  # float16 columns; the forward passes differ in rounding only
+
+
 def test_two_tile_sizes_agree(tmp_path, tiny_weights):
     _, a = segment(tmp_path, tiny_weights, "a.laz", tile_points=20_000, write="extra-dim")
     _, b = segment(tmp_path, tiny_weights, "b.laz", tile_points=70_000, write="extra-dim")

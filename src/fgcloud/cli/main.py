@@ -347,6 +347,9 @@ def segment(
     halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
     workers: Annotated[int, typer.Option("--workers", help="CPU threads preparing upcoming tiles (0: none).")] = 1,
     prefetch: Annotated[int, typer.Option("--prefetch", help="Prepared tiles kept ready ahead of the network.")] = 2,
+    batch_points: Annotated[int, typer.Option(
+        "--batch-points", help="Run consecutive tiles as one batch up to this many points (-1: 2e6 on CUDA, "
+        "off on CPU; 0: off). Same labels either way.")] = -1,
     tile_points: TilePoints = 500_000,
     report: ReportOpt = None,
     force: Force = False,
@@ -360,7 +363,7 @@ def segment(
     run = SegmentRun(weights=weights, device=device.value, threads=threads, tile_points=tile_points, halo=halo,
                      write=write.value, probabilities=probabilities, min_confidence=min_confidence,
                      keep_classes=_codes(keep_classes), split_vegetation=split_vegetation, workers=workers,
-                     prefetch=prefetch, force=force, tmp_dir=tmp_dir)
+                     prefetch=prefetch, batch_points=batch_points, force=force, tmp_dir=tmp_dir)
     with open_clouds(inputs) as clouds:
         total = sum(c.point_count for c in clouds)
         with stage_progress(total, quiet) as progress:

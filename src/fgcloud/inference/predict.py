@@ -78,6 +78,9 @@ class Predictor:
     timings: dict = field(default_factory=lambda: {"prepare": 0.0, "network": 0.0})
     #: the file's intensity scale (``TiledCloud.intensity_scale``) for feature set v2
     intensity_scale: float | None = None
+    #: run consecutive tiles as one batch up to this many points (0: one tile at a time); what a
+    #: GPU wants (``default_batch_points``), and the same probabilities as tile by tile
+    batch_points: int = 0
 
     def prepare_tile(self, core: np.ndarray, halo: np.ndarray) -> tuple[Prepared, int]:
         cfg = self.model.cfg
@@ -107,6 +110,37 @@ class Predictor:
             probs = torch.softmax(logits[:n_core].float(), dim=1).cpu().numpy()
         self.timings["network"] += time.perf_counter() - t
         return probs
+
+    def run_many(self, items: list[tuple[Prepared, int]]) -> list[np.ndarray]:
+        """``run`` for several prepared tiles in one forward pass (``merge_tiles``)."""
+        import torch
+
+        from fgcloud.models.inputs import merge_tiles, to_tensors
+
+        live = [i for i, (p, _) in enumerate(items) if p.n_points > 0]
+        out = [np.zeros((0, self.model.cfg.num_classes), dtype=np.float32) for _ in items]
+        if len(live) <= 1:
+            return [self.run(p, n) for p, n in items]
+        t = time.perf_counter()
+        merged = merge_tiles([items[i][0] for i in live])
+        batch = to_tensors(merged, self.device)
+        with torch.inference_mode():
+            if self.device == "cuda":
+                with torch.autocast("cuda", dtype=torch.float16):
+                    logits = self.model(batch)["logits"]
+            else:
+                logits = self.model(batch)["logits"]
+            starts = merged.tile_offsets[0]
+            for j, i in enumerate(live):
+                rows = logits[int(starts[j]) : int(starts[j]) + items[i][1]]
+                out[i] = torch.softmax(rows.float(), dim=1).cpu().numpy()
+        self.timings["network"] += time.perf_counter() - t
+        return out
+
+
+def default_batch_points(device: str) -> int:
+    """Points per forward pass: several default tiles on a GPU, one tile at a time on a CPU."""
+    return 2_000_000 if device == "cuda" else 0
 
 
 def predict_tiles(predictor: Predictor, tiles: Sequence[Tile], workers: int = 1, prefetch: int = 2,
@@ -147,16 +181,32 @@ def predict_tiles(predictor: Predictor, tiles: Sequence[Tile], workers: int = 1,
     for th in threads:
         th.start()
     try:
+        pending: list = []  # (tile, index, (prepared, n_core)) waiting to be batched
         for i, tile in enumerate(tiles):
             index, item, exc = slots[i].get()
             budget.release()
             if exc is not None:
                 raise exc
-            prepared, n = item
-            yield index, predictor.run(prepared, n)
-            if on_tile:
-                on_tile(tile)
+            if predictor.batch_points <= 0:
+                yield index, predictor.run(*item)
+                if on_tile:
+                    on_tile(tile)
+                continue
+            pending.append((tile, index, item))
+            size = sum(p.n_points for _, _, (p, _) in pending)
+            upcoming = tiles[i + 1].n_core + tiles[i + 1].n_halo if i + 1 < len(tiles) else 0
+            if i + 1 == len(tiles) or size + upcoming > predictor.batch_points:
+                yield from _flush(predictor, pending, on_tile)
+                pending = []
     finally:
         stop.set()
         for _ in threads:
             budget.release()
+
+
+def _flush(predictor: Predictor, pending: list, on_tile: Callable[[Tile], None] | None):
+    probs = predictor.run_many([item for _, _, item in pending])
+    for (tile, index, _), p in zip(pending, probs, strict=True):
+        yield index, p
+        if on_tile:
+            on_tile(tile)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.inference.predict import Predictor, predict_tiles, resolve_device
+from fgcloud.inference.predict import Predictor, default_batch_points, predict_tiles, resolve_device
 from fgcloud.io import PointCloud, check_target
 from fgcloud.tiling.engine import OutputStream, PointColumns, output_targets, with_extra_dims, write_points
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud, workdir_for
@@ -45,6 +45,7 @@ class SegmentRun:
     split_vegetation: bool = True
     workers: int = 1
     prefetch: int = 2
+    batch_points: int = -1  # -1: default_batch_points(device)
     force: bool = False
     tmp_dir: str | None = None
     seed: int = 0
@@ -80,7 +81,8 @@ def load_predictor(run: SegmentRun):
         torch.set_num_threads(run.threads)
     weights = run.weights or str(DEFAULT_WEIGHTS)
     model, class_map, _ = load_model(weights, device)
-    return Predictor(model, class_map, device, seed=run.seed), weights, device
+    batch = run.batch_points if run.batch_points >= 0 else default_batch_points(device)
+    return Predictor(model, class_map, device, seed=run.seed, batch_points=batch), weights, device
 
 
 def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress: Progress | None = None,

@@ -110,26 +110,25 @@ class FGNet(nn.Module):
         cfg = self.cfg
         xyz, nbr, pool, up, radius = batch["xyz"], batch["neighbors"], batch["pool"], batch["up"], batch["radius"]
         feat = self.stem(batch["features"])  # (N0, stem)
+        tiles = batch.get("tile_offsets")  # several tiles in one batch: see models.inputs.merge_tiles
         skips, kernels = [], []
         for s, block in enumerate(self.encoder):
-            feat, kernel, rel = block(xyz[s], feat, nbr[s], float(radius[s]))
+            feat, kernel, rel = block(xyz[s], feat, nbr[s], radius[s] if tiles is not None else float(radius[s]))
             if kernel is not None and kernel.shape[0] == rel.shape[0]:
                 kernels.append((kernel, rel))
             skips.append(feat)
             if s < cfg.stages - 1:
                 feat = feat[pool[s]].max(dim=1).values  # IDS level s -> s+1, max over neighbours
         last_xyz = xyz[cfg.stages - 1]
-        if self.sampler is not None:
-            m = max(1, int(round(len(feat) * cfg.gss_ratio)))
-            b_xyz, b_feat, gss_idx = self.sampler(last_xyz, feat, m, tau, generator)
-        else:
-            b_xyz, b_feat, gss_idx = last_xyz, feat, torch.arange(len(feat), device=feat.device)
-        m_in = self.bottleneck(b_feat)
-        m_out = self.attention(m_in) if self.attention is not None else m_in
-        scene = self.scene_head(m_out.max(dim=0).values) if self.scene_head is not None else None
+        if tiles is None:
+            up_feat, scene, gss_idx = self._bottleneck(last_xyz, feat, tau, generator)
+        else:  # GSS, attention and the scene head see one tile at a time, as when run alone
+            ends = tiles[cfg.stages - 1].tolist()
+            outs = [self._bottleneck(last_xyz[a:b], feat[a:b], tau, generator) for a, b in zip(ends[:-1], ends[1:], strict=True)]
+            up_feat = torch.cat([o[0] for o in outs])
+            scene = torch.stack([o[1] for o in outs]) if self.scene_head is not None else None
+            gss_idx = torch.cat([o[2] + a for o, a in zip(outs, ends[:-1], strict=True)])
         # decoder
-        up_b = _nearest(last_xyz, b_xyz)  # (n_{h-1},) into the bottleneck points
-        up_feat = m_out[up_b]
         dec = up_feat
         stage_logits: list[torch.Tensor] = [None] * cfg.stages  # type: ignore[list-item]
         for i, level in enumerate(reversed(range(cfg.stages))):
@@ -147,6 +146,23 @@ class FGNet(nn.Module):
         fused = self.fuse(torch.cat(to_full, dim=-1))
         return {"logits": fused, "stage_logits": stage_logits, "scene_logits": scene, "kernels": kernels,
                 "gss_index": gss_idx}
+
+    def _bottleneck(self, last_xyz: torch.Tensor, feat: torch.Tensor, tau: float,
+                    generator: torch.Generator | None):
+        """GSS -> bottleneck MLP -> global attention -> scene head, on one tile's deepest level.
+
+        Returns (features up-sampled back to the deepest level (n, c), scene logits or None, GSS index).
+        """
+        if self.sampler is not None:
+            m = max(1, int(round(len(feat) * self.cfg.gss_ratio)))
+            b_xyz, b_feat, gss_idx = self.sampler(last_xyz, feat, m, tau, generator)
+        else:
+            b_xyz, b_feat, gss_idx = last_xyz, feat, torch.arange(len(feat), device=feat.device)
+        m_in = self.bottleneck(b_feat)
+        m_out = self.attention(m_in) if self.attention is not None else m_in
+        scene = self.scene_head(m_out.max(dim=0).values) if self.scene_head is not None else None
+        up_b = _nearest(last_xyz, b_xyz)  # (n_{h-1},) into the bottleneck points
+        return m_out[up_b], scene, gss_idx
 
 
 def _nearest(points: torch.Tensor, targets: torch.Tensor, block: int = 8192) -> torch.Tensor:

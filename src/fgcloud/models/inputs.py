@@ -123,6 +123,10 @@ class Prepared:
     radius: list[float]
     features: np.ndarray
     labels: list[np.ndarray] | None = None
+    #: set by ``merge_tiles``: per level, the offsets of each tile's points (tiles + 1,), and each
+    #: point's own tile radius; the network then keeps GSS and attention within a tile
+    tile_offsets: list[np.ndarray] | None = None
+    radius_points: list[np.ndarray] | None = None
 
     @property
     def n_points(self) -> int:
@@ -134,7 +138,7 @@ def prepare(block: np.ndarray, stages: int, k: int, ratio: int, labels: np.ndarr
     """Features, the IDS chain of ``stages - 1`` down-samplings and per-level labels of a tile."""
     xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
     xyz = (xyz - xyz.min(axis=0)).astype(np.float32) if len(xyz) else xyz.astype(np.float32)
-    chain = build_chain(xyz, ratios=(ratio,) * (stages - 1), k=k, method=method, seed=seed)
+    chain = build_chain(xyz, ratios=(ratio,) * (stages - 1), k=k, method=method, seed=seed, ids=block["index"])
     radius = []
     for lvl, nbr in enumerate(chain.neighbors):
         pts = chain.xyz[lvl]
@@ -155,7 +159,7 @@ def to_tensors(p: Prepared, device: str = "cpu") -> dict:
     def t(a, dtype=None):
         return torch.as_tensor(a, dtype=dtype, device=device)
 
-    return {
+    out = {
         "xyz": [t(x, torch.float32) for x in p.xyz],
         "neighbors": [t(n, torch.long) for n in p.neighbors],
         "pool": [t(x, torch.long) for x in p.pool],
@@ -164,6 +168,27 @@ def to_tensors(p: Prepared, device: str = "cpu") -> dict:
         "features": t(p.features, torch.float32),
         "labels": [t(x, torch.long) for x in p.labels] if p.labels is not None else None,
     }
+    if p.tile_offsets is not None:
+        out["tile_offsets"] = [torch.as_tensor(o) for o in p.tile_offsets]  # stays on the CPU (slicing)
+        out["radius"] = [t(r, torch.float32) for r in p.radius_points]
+    return out
+
+
+def merge_tiles(parts: list[Prepared]) -> Prepared:
+    """Several tiles as one network input that gives each tile the output it gets alone.
+
+    Per-point layers do not mix points; the tile-wide parts (each level's radius, GSS, global
+    attention, scene head) are kept per tile through ``tile_offsets`` and ``radius_points``.
+    A GPU runs one large batch faster than several small ones.
+    """
+    merged = merge(parts)
+    levels = len(parts[0].xyz)
+    merged.tile_offsets = [np.cumsum([0] + [len(p.xyz[lvl]) for p in parts]) for lvl in range(levels)]
+    merged.radius_points = [
+        np.concatenate([np.full(len(p.xyz[lvl]), p.radius[lvl], np.float32) for p in parts])
+        for lvl in range(len(parts[0].radius))
+    ]
+    return merged
 
 
 def merge(parts: list[Prepared]) -> Prepared:

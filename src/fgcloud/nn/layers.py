@@ -126,8 +126,10 @@ class FGConv(nn.Module):
         self.mlp = Mlp(f_int, c_out, norm=spec.norm)
         self.closed_form = True  # factorised GCM reductions without materialising F2 (same numbers)
 
-    def forward(self, xyz: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, radius: float):
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, radius: float | torch.Tensor):
         spec = self.spec
+        if isinstance(radius, torch.Tensor):  # one radius per point: several tiles in one batch
+            radius = radius[:, None, None]
         rel = (gather(xyz, nbr) - xyz[:, None, :]) / radius  # (N, K, 3), translation invariant
         pk = torch.cat([rel, gather(feat, nbr)], dim=-1)  # P_k, (N, K, p = 3+C)
         # F^i = [z * P_k, P_k, F2_k] (PFM then GCM) is never materialised: every use of it below

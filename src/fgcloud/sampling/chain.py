@@ -65,19 +65,24 @@ def knn(data: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.n
 
 
 def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int = 16, method: str = "ids",
-                density: np.ndarray | None = None, seed: int = 0) -> Chain:
-    """Sampling chain of ``len(ratios)`` down-samplings of ``xyz`` (n, 3) float (tile-relative metres)."""
+                density: np.ndarray | None = None, seed: int = 0, ids: np.ndarray | None = None) -> Chain:
+    """Sampling chain of ``len(ratios)`` down-samplings of ``xyz`` (n, 3) float (tile-relative metres).
+
+    ``ids`` (n,) are the points' global indices: a point's random key is a hash of its id, so it
+    draws the same number whichever tile holds it (the default is the position in ``xyz``).
+    """
     if method not in CHAIN_METHODS:
         raise OptionError(f"sampling method must be one of {', '.join(CHAIN_METHODS)} (got {method!r})")
     if any(r < 1 for r in ratios):
         raise OptionError(f"sampling ratios must be >= 1 (got {ratios})")
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
     levels, neighbors, subs, pools, ups = [pts], [], [], [], []
+    ident = np.arange(len(pts), dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
     for level, ratio in enumerate(ratios):
         dist, nbr = knn(pts, pts, k)
         neighbors.append(nbr)
         m = max(1, len(pts) // ratio) if len(pts) else 0
-        idx = np.arange(len(pts), dtype=np.int64)
+        idx = ident
         if method == "random":
             sub = select_top(hash_uniform(idx + (level << 40), seed), m)
         elif method == "fps":
@@ -91,6 +96,7 @@ def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int 
                 log_w = 2.0 * np.log(np.maximum(mean_d, 1e-6))
             sub = select_top(log_w + gumbel(idx + (level << 40), seed), m)
         nxt = pts[sub]
+        ident = ident[sub]
         _, pool = knn(pts, nxt, k)
         _, up = knn(nxt, pts, 1)
         subs.append(sub)
