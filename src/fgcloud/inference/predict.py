@@ -102,14 +102,18 @@ class Predictor:
         t = time.perf_counter()
         batch = to_tensors(prepared, self.device)
         with torch.inference_mode():
-            if self.device == "cuda":
-                with torch.autocast("cuda", dtype=torch.float16):
-                    logits = self.model(batch)["logits"]
-            else:
-                logits = self.model(batch)["logits"]
-            probs = torch.softmax(logits[:n_core].float(), dim=1).cpu().numpy()
+            probs = torch.softmax(self._logits(batch)[:n_core].float(), dim=1).cpu().numpy()
         self.timings["network"] += time.perf_counter() - t
         return probs
+
+    def _logits(self, batch: dict):
+        """The fused logits of a forward pass; float16 autocast on CUDA."""
+        import torch
+
+        if self.device == "cuda":
+            with torch.autocast("cuda", dtype=torch.float16):
+                return self.model(batch)["logits"]
+        return self.model(batch)["logits"]
 
     def run_many(self, items: list[tuple[Prepared, int]]) -> list[np.ndarray]:
         """``run`` for several prepared tiles in one forward pass (``merge_tiles``)."""
@@ -125,11 +129,7 @@ class Predictor:
         merged = merge_tiles([items[i][0] for i in live])
         batch = to_tensors(merged, self.device)
         with torch.inference_mode():
-            if self.device == "cuda":
-                with torch.autocast("cuda", dtype=torch.float16):
-                    logits = self.model(batch)["logits"]
-            else:
-                logits = self.model(batch)["logits"]
+            logits = self._logits(batch)
             starts = merged.tile_offsets[0]
             for j, i in enumerate(live):
                 rows = logits[int(starts[j]) : int(starts[j]) + items[i][1]]
