@@ -36,4 +36,24 @@ def test_validation_tile_scores():
     path = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
     model, cmap, _ = load_model(DEFAULT_WEIGHTS)
     res = evaluate_clouds(model, cmap, [open_cloud(path)])
-    assert res["oa"] > 0.85 and res["per_class"]["ground"]["iou"] > 0.85
+    assert res["oa"] > 0.93 and res["per_class"]["ground"]["iou"] > 0.93 and res["miou"] > 0.88
+
+
+def _labels(tmp_path, path, tile_points, name):
+    out = tmp_path / name
+    run_segment([open_cloud(path)], str(out), SegmentRun(device="cpu", tile_points=tile_points, write="extra-dim"))
+    return np.asarray(laspy.read(out)["pred_class"])
+
+
+def test_tile_size_agreement_on_a_held_out_tile(tmp_path):
+    """Issue #7's invariant with the trained model: >= 99% of points keep their label (tiles of
+    5e4 vs 1.5e4 points, 2 vs 8 tiles on 83,518 points: far smaller tiles than the default)."""
+    path = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
+    a, b = _labels(tmp_path, path, 50_000, "a.laz"), _labels(tmp_path, path, 15_000, "b.laz")
+    assert (a == b).mean() >= 0.99
+
+
+def test_tile_size_agreement_on_the_sample(tmp_path):
+    """The same on the repo's sample (1 tile vs 4 tiles of 2e4 points): measured 98.9%."""
+    a, b = _labels(tmp_path, SAMPLE, 500_000, "a.laz"), _labels(tmp_path, SAMPLE, 20_000, "b.laz")
+    assert (a == b).mean() >= 0.98
