@@ -25,9 +25,11 @@ Coordinates enter the network as neighbour offsets only (translation invariant).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
 from fgcloud.sampling.chain import build_chain
 
@@ -91,23 +93,95 @@ def point_features(block: np.ndarray, feature_set: str = "v1", neighbors: np.nda
 
 def _eigen_features(block: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
     """(n, 6) linearity, planarity, scattering, verticality, z range, height above the k-NN's min."""
-    xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
-    out = np.empty((len(xyz), 6), dtype=np.float32)
-    for s in range(0, len(xyz), 1 << 17):  # chunks bound the (n, k, 3) temporary
-        nb = xyz[neighbors[s : s + (1 << 17)]]  # float64: relative coordinates, exact enough
-        centred = nb - nb.mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", centred, centred) / nb.shape[1]
-        evals, evecs = np.linalg.eigh(cov)  # ascending
-        l3, l2, l1 = (np.maximum(evals[:, i], 0.0) for i in range(3))
-        l1 = np.maximum(l1, 1e-12)
-        zc = nb[:, :, 2]
-        o = out[s : s + len(nb)]
-        o[:, 0] = (l1 - l2) / l1
-        o[:, 1] = (l2 - l3) / l1
-        o[:, 2] = l3 / l1
-        o[:, 3] = 1.0 - np.abs(evecs[:, 2, 0])
-        o[:, 4] = np.clip(zc.max(axis=1) - zc.min(axis=1), 0, 4)
-        o[:, 5] = np.clip(xyz[s : s + len(nb), 2] - zc.min(axis=1), 0, 4)
+    xyz = np.ascontiguousarray(np.stack([block["x"], block["y"], block["z"]], axis=1), dtype=np.float64)
+    return _eigen_kernel(xyz, np.ascontiguousarray(neighbors, dtype=np.int64))
+
+
+@njit(parallel=True, cache=True)
+def _eigen_kernel(xyz, nbr):  # pragma: no cover - compiled
+    """Covariance of each point's k-NN and its eigen-decomposition in closed form (Smith 1961).
+
+    The eigenvalues l1 >= l2 >= l3 come from the trigonometric solution of the symmetric 3 x 3
+    characteristic polynomial; the normal (eigenvector of l3) is the largest cross product of two
+    rows of C - l3 I. Degenerate neighbourhoods (all points equal: C = 0) give ratios 0 and
+    verticality 1, as numpy's eigh does.
+    """
+    n, k = nbr.shape
+    out = np.empty((n, 6), np.float32)
+    for i in prange(n):
+        mx = my = mz = 0.0
+        zmin = np.inf
+        zmax = -np.inf
+        for j in range(k):
+            p = nbr[i, j]
+            mx += xyz[p, 0]
+            my += xyz[p, 1]
+            mz += xyz[p, 2]
+            zmin = min(zmin, xyz[p, 2])
+            zmax = max(zmax, xyz[p, 2])
+        mx /= k
+        my /= k
+        mz /= k
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for j in range(k):
+            p = nbr[i, j]
+            dx = xyz[p, 0] - mx
+            dy = xyz[p, 1] - my
+            dz = xyz[p, 2] - mz
+            a00 += dx * dx
+            a01 += dx * dy
+            a02 += dx * dz
+            a11 += dy * dy
+            a12 += dy * dz
+            a22 += dz * dz
+        a00 /= k
+        a01 /= k
+        a02 /= k
+        a11 /= k
+        a12 /= k
+        a22 /= k
+        q = (a00 + a11 + a22) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+        pp = math.sqrt(p2 / 6.0)
+        if pp < 1e-30:
+            l1 = l2 = l3 = q
+        else:
+            b00, b11, b22 = (a00 - q) / pp, (a11 - q) / pp, (a22 - q) / pp
+            b01, b02, b12 = a01 / pp, a02 / pp, a12 / pp
+            r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+            r = min(max(r, -1.0), 1.0)
+            phi = math.acos(r) / 3.0
+            l1 = q + 2.0 * pp * math.cos(phi)
+            l3 = q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+            l2 = 3.0 * q - l1 - l3
+        l1 = max(l1, 0.0)
+        l2 = max(l2, 0.0)
+        l3 = max(l3, 0.0)
+        # normal: eigenvector of the smallest eigenvalue
+        r0x, r0y, r0z = a00 - l3, a01, a02
+        r1x, r1y, r1z = a01, a11 - l3, a12
+        r2x, r2y, r2z = a02, a12, a22 - l3
+        best = 0.0
+        nz = 0.0
+        for c in range(3):
+            if c == 0:
+                cx, cy, cz = r0y * r1z - r0z * r1y, r0z * r1x - r0x * r1z, r0x * r1y - r0y * r1x
+            elif c == 1:
+                cx, cy, cz = r0y * r2z - r0z * r2y, r0z * r2x - r0x * r2z, r0x * r2y - r0y * r2x
+            else:
+                cx, cy, cz = r1y * r2z - r1z * r2y, r1z * r2x - r1x * r2z, r1x * r2y - r1y * r2x
+            norm2 = cx * cx + cy * cy + cz * cz
+            if norm2 > best:
+                best = norm2
+                nz = cz / math.sqrt(norm2)
+        den = max(l1, 1e-12)
+        out[i, 0] = (l1 - l2) / den
+        out[i, 1] = (l2 - l3) / den
+        out[i, 2] = l3 / den
+        out[i, 3] = 1.0 - abs(nz)
+        out[i, 4] = min(max(zmax - zmin, 0.0), 4.0)
+        out[i, 5] = min(max(xyz[i, 2] - zmin, 0.0), 4.0)
     return out
 
 
