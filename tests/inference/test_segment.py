@@ -55,6 +55,15 @@ def test_batched_tiles_give_the_labels_of_tile_by_tile(tmp_path, tiny_weights):
     np.testing.assert_allclose(pa, pb, atol=2e-3)  # float16 columns; the forward passes differ in rounding only
 
 
+def test_compiled_first_layer_gives_the_labels_of_eager(tmp_path, tiny_weights):
+    """``--compile on`` (torch.compile of the level-0 FG-Conv) vs ``off``: the same points labelled."""
+    _, a = segment(tmp_path, tiny_weights, "a.laz", compile="off", write="extra-dim", probabilities=True)
+    rep, b = segment(tmp_path, tiny_weights, "b.laz", compile="on", write="extra-dim", probabilities=True)
+    assert "compile" in rep.timings
+    assert (np.asarray(a["pred_class"]) == np.asarray(b["pred_class"])).mean() > 0.999
+    np.testing.assert_allclose(np.asarray(a["confidence"]), np.asarray(b["confidence"]), atol=2e-3)
+
+
 def test_two_tile_sizes_agree(tmp_path, tiny_weights):
     _, a = segment(tmp_path, tiny_weights, "a.laz", tile_points=20_000, write="extra-dim")
     _, b = segment(tmp_path, tiny_weights, "b.laz", tile_points=70_000, write="extra-dim")

@@ -43,10 +43,11 @@ def _device_name(device: str) -> str:
 
 def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES, *, weights: str | None = None,
         device: str = "auto", threads: int = 0, tile_points: int = 500_000, peer: bool = True,
-        repeat: int = 1) -> dict:
+        repeat: int = 1, compile: str = "auto") -> dict:
     import torch
 
-    from fgcloud.inference.segment import SegmentRun, load_predictor, run_segment
+    from fgcloud.inference.predict import compile_first_levels
+    from fgcloud.inference.segment import SegmentRun, load_predictor, run_segment, wants_compile
     from fgcloud.replicate import replicate
 
     with tempfile.TemporaryDirectory(prefix="fgcloud-bench-") as tmp:
@@ -59,7 +60,8 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
             replicate(inputs, src, sum(open_cloud(p).point_count for p in inputs))
         cloud = open_cloud(src)
         n = cloud.point_count
-        run_cfg = SegmentRun(weights=weights, device=device, threads=threads, tile_points=tile_points, force=True)
+        run_cfg = SegmentRun(weights=weights, device=device, threads=threads, tile_points=tile_points, force=True,
+                             compile=compile)
         predictor, wpath, dev = load_predictor(run_cfg)
         out: dict = {"points": n, "device": dev, "device_name": _device_name(dev), "threads": torch.get_num_threads(),
                      "tile_points": tile_points, "weights": wpath, "input": [str(p) for p in inputs],
@@ -101,7 +103,12 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
 
             timed("prepare", prep)
             if "network" in stages:
-                predictor.run(*prepared[0])  # warm-up (allocator, kernels)
+                out["compiled"] = wants_compile(run_cfg, dev, n)
+                t = time.perf_counter()
+                if out["compiled"]:
+                    compile_first_levels(predictor.model)
+                predictor.run(*prepared[0])  # warm-up (allocator, kernels; the compile when on)
+                out["warmup_s"] = time.perf_counter() - t
                 if dev == "cuda":
                     torch.cuda.synchronize()
 

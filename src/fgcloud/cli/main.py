@@ -271,6 +271,8 @@ def benchmark(
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
     tile_points: TilePoints = 500_000,
+    compile_: Annotated[str, typer.Option("--compile", help="As for segment: auto, on, off (compile time reported "
+                                          "apart as warmup_s, outside the network figure).")] = "auto",
 ) -> None:
     """Time a stage on real data, beside a peer in the same run; seconds per 10^6 points and ratios."""
     from fgcloud.bench.common import SAMPLE, default_inputs
@@ -284,7 +286,7 @@ def benchmark(
                 raise OptionError(f"--input {p}: no such file")
         stages = pipeline.STAGES if stage is BenchStage.all else (stage.value,)
         result = pipeline.run(paths, points[0] if points else None, stages, weights=weights, device=device.value,
-                              threads=threads, tile_points=tile_points, peer=peer, repeat=repeat)
+                              threads=threads, tile_points=tile_points, peer=peer, repeat=repeat, compile=compile_)
         if as_json:
             sys.stdout.write(json.dumps(result, indent=2) + "\n")
         else:
@@ -350,6 +352,9 @@ def segment(
     batch_points: Annotated[int, typer.Option(
         "--batch-points", help="Run consecutive tiles as one batch up to this many points (-1: 2e6 on CUDA, "
         "off on CPU; 0: off). Same labels either way.")] = -1,
+    compile_: Annotated[str, typer.Option(
+        "--compile", help="torch.compile the first two FG-Conv layers: auto (CPU, files of 2e6+ points), on, off. "
+        "~2x faster network on the CPU after a 10-40 s compile.")] = "auto",
     tile_points: TilePoints = 500_000,
     report: ReportOpt = None,
     force: Force = False,
@@ -363,7 +368,7 @@ def segment(
     run = SegmentRun(weights=weights, device=device.value, threads=threads, tile_points=tile_points, halo=halo,
                      write=write.value, probabilities=probabilities, min_confidence=min_confidence,
                      keep_classes=_codes(keep_classes), split_vegetation=split_vegetation, workers=workers,
-                     prefetch=prefetch, batch_points=batch_points, force=force, tmp_dir=tmp_dir)
+                     prefetch=prefetch, batch_points=batch_points, compile=compile_, force=force, tmp_dir=tmp_dir)
     with open_clouds(inputs) as clouds:
         total = sum(c.point_count for c in clouds)
         with stage_progress(total, quiet) as progress:

@@ -138,6 +138,25 @@ class Predictor:
         return out
 
 
+#: ``--compile auto`` compiles on the CPU from this many points on (compiling costs 10-40 s once)
+COMPILE_AUTO_POINTS = 2_000_000
+
+
+def compile_first_levels(model, levels: int = 2) -> None:
+    """``torch.compile`` the FG-Conv of the first ``levels`` encoder stages in place.
+
+    They hold most of the CPU forward time (level 0 has every point, level 1 a quarter); inductor
+    fuses their chains of (N, K, Ns) and (N, K, p) element-wise operations. On a 5.3e5-point tile
+    here: forward 4.58 s eager, 3.09 s with level 0 compiled, 2.57 s with levels 0-1; outputs equal
+    up to float rounding (|diff| ~ 6e-6). Dynamic shapes: tiles of every size share the kernels.
+    """
+    import torch
+
+    for block in list(model.encoder)[:levels]:
+        if not isinstance(block.conv, torch._dynamo.eval_frame.OptimizedModule):
+            block.conv = torch.compile(block.conv, dynamic=True)
+
+
 def default_batch_points(device: str) -> int:
     """Points per forward pass: several default tiles on a GPU, one tile at a time on a CPU."""
     return 2_000_000 if device == "cuda" else 0

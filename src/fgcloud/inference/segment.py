@@ -22,7 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.inference.predict import Predictor, default_batch_points, predict_tiles, resolve_device
+from fgcloud.inference.predict import (
+    COMPILE_AUTO_POINTS,
+    Predictor,
+    compile_first_levels,
+    default_batch_points,
+    predict_tiles,
+    resolve_device,
+)
 from fgcloud.io import PointCloud, check_target
 from fgcloud.tiling.engine import OutputStream, PointColumns, output_targets, with_extra_dims, write_points
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud, workdir_for
@@ -46,6 +53,7 @@ class SegmentRun:
     workers: int = 1
     prefetch: int = 2
     batch_points: int = -1  # -1: default_batch_points(device)
+    compile: str = "auto"  # auto | on | off: torch.compile the first FG-Convs (predict.compile_first_levels)
     force: bool = False
     tmp_dir: str | None = None
     seed: int = 0
@@ -53,6 +61,8 @@ class SegmentRun:
     def __post_init__(self) -> None:
         if self.write not in ("classification", "extra-dim"):
             raise OptionError(f"--write must be classification or extra-dim (got {self.write!r})")
+        if self.compile not in ("auto", "on", "off"):
+            raise OptionError(f"--compile must be auto, on or off (got {self.compile!r})")
         if not 0 <= self.min_confidence <= 1:
             raise OptionError(f"--min-confidence must be in [0, 1] (got {self.min_confidence})")
         if self.halo < 0:
@@ -69,6 +79,11 @@ class SegmentReport:
     class_counts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     outputs: list = field(default_factory=list)
+
+
+def wants_compile(run: SegmentRun, device: str, n_points: int) -> bool:
+    """``on``; or ``auto`` on the CPU for files of at least COMPILE_AUTO_POINTS points."""
+    return run.compile == "on" or (run.compile == "auto" and device == "cpu" and n_points >= COMPILE_AUTO_POINTS)
 
 
 def load_predictor(run: SegmentRun):
@@ -114,6 +129,10 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
         timings["tile"] = time.perf_counter() - t
         n = tiled.n_points
         report.points, report.tiles = n, len(tiled.tiles)
+        if wants_compile(run, predictor.device, n):
+            t = time.perf_counter()
+            compile_first_levels(predictor.model)
+            timings["compile"] = time.perf_counter() - t  # lazy: the first tile pays the rest
         cols = PointColumns(workdir, n)
         pred = cols.add("pred", np.uint8)
         conf = cols.add("conf", np.float32)
