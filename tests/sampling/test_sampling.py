@@ -145,6 +145,23 @@ def test_chain_shapes_and_indices():
         assert all(np.array_equal(a, b) for a, b in zip(chain.sub, again.sub, strict=True))
 
 
+def test_chain_pool_and_up_equal_direct_queries():
+    """pool/up derived from the level's k-NN are what direct k-NN queries give (up to distance ties)."""
+    from pykdtree.kdtree import KDTree
+
+    las = laspy.read(FIXTURE)
+    xyz = np.stack([las.x, las.y, las.z], axis=1)
+    xyz = (xyz - xyz.min(axis=0)).astype(np.float32)
+    chain = build_chain(xyz, ratios=(4, 4, 4), k=16, method="ids", seed=1)
+    for lvl in range(3):
+        pts, nxt = chain.xyz[lvl], chain.xyz[lvl + 1]
+        d_pool, _ = KDTree(pts).query(nxt, k=16)
+        got = np.linalg.norm(pts[chain.pool[lvl]] - nxt[:, None, :], axis=2)
+        np.testing.assert_allclose(got, d_pool, rtol=1e-5, atol=1e-5)
+        d_up, _ = KDTree(nxt).query(pts, k=1)
+        np.testing.assert_allclose(np.linalg.norm(nxt[chain.up[lvl]] - pts, axis=1), d_up, rtol=1e-5, atol=1e-5)
+
+
 def test_select_top_matches_streaming_threshold():
     from fgcloud.sampling import select_top
 

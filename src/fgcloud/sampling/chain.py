@@ -64,6 +64,25 @@ def knn(data: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.n
     return d, i
 
 
+def nearest_kept(nbr: np.ndarray, sub: np.ndarray, kept: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """For each point, the position in ``sub`` of its nearest kept point. (n,) int64.
+
+    ``nbr`` is the points' k-NN among themselves, sorted by distance: the first kept point of a
+    row is the nearest kept point overall (any kept point outside the row is at least as far as
+    the row's last). Rows with no kept point fall back to a 1-NN query among the kept points.
+    """
+    where = np.full(len(pts), -1, dtype=np.int64)
+    where[sub] = np.arange(len(sub))
+    pos = where[nbr]  # (n, k), -1 for points not kept
+    hit = pos >= 0
+    first = hit.argmax(axis=1)
+    up = pos[np.arange(len(pts)), first]
+    miss = ~hit.any(axis=1)
+    if miss.any():
+        up[miss] = knn(kept, pts[miss], 1)[1][:, 0]
+    return up
+
+
 def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int = 16, method: str = "ids",
                 density: np.ndarray | None = None, seed: int = 0, ids: np.ndarray | None = None) -> Chain:
     """Sampling chain of ``len(ratios)`` down-samplings of ``xyz`` (n, 3) float (tile-relative metres).
@@ -97,11 +116,14 @@ def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int 
             sub = select_top(log_w + gumbel(idx + (level << 40), seed), m)
         nxt = pts[sub]
         ident = ident[sub]
-        _, pool = knn(pts, nxt, k)
-        _, up = knn(nxt, pts, 1)
+        # A kept point is a level-l point, so its k nearest level-l points are its own row of the
+        # level's k-NN; and a point's nearest kept point is the first kept one in its (sorted) row,
+        # when the row holds one (all but ~(1 - 1/ratio)^k of the points): two queries saved.
+        pool = nbr[sub]
+        up = nearest_kept(nbr, sub, nxt, pts)
         subs.append(sub)
         pools.append(pool)
-        ups.append(up[:, 0])
+        ups.append(up)
         levels.append(nxt)
         pts = nxt
     neighbors.append(knn(pts, pts, k)[1])
