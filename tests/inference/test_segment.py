@@ -110,3 +110,39 @@ def test_feet_file_is_segmented_in_metres(tmp_path, tiny_weights):
     src = shared("als/pdal/autzen_class.las")
     rep, las = segment(tmp_path, tiny_weights, "autzen.las", src=src)
     assert len(las.points) == 110_000 and rep.tiles == 1
+
+
+def test_autocast_path_and_its_float32_fallback_on_the_cpu(tiny_weights):
+    """The CUDA path's reduced-precision logic, run on the CPU with bfloat16 autocast."""
+    import torch
+
+    from fgcloud.inference.predict import Predictor, default_autocast
+    from fgcloud.models.weights import load_model
+    from fgcloud.tiling.tiled import TiledCloud, workdir_for
+
+    assert default_autocast("cuda") == ("cuda", "float16") and default_autocast("cpu") is None
+    model, cmap, _ = load_model(tiny_weights)
+    with TiledCloud.build([open_cloud(SAMPLE)], workdir_for(None), tile_points=10**7, halo=10.0) as tiled:
+        core, halo = tiled.tiles[0].load()
+        exact = Predictor(model, cmap)
+        low = Predictor(model, cmap, autocast=("cpu", "bfloat16"))
+        prepared, n = exact.prepare_tile(core, halo)
+        p32, p16 = exact.run(prepared, n), low.run(prepared, n)
+    assert (p32.argmax(1) == p16.argmax(1)).mean() > 0.95  # bfloat16 keeps 8 bits of mantissa
+    assert low.timings.get("autocast_fallbacks", 0) == 0
+
+    real_forward = model.forward
+
+    def overflowing(batch, **kw):  # what a float16 overflow looks like: inf logits under autocast
+        out = real_forward(batch, **kw)
+        if torch.is_autocast_enabled("cpu"):
+            out["logits"] = out["logits"] * float("inf")
+        return out
+
+    model.forward = overflowing
+    try:
+        again = low.run(prepared, n)
+    finally:
+        model.forward = real_forward
+    assert low.timings["autocast_fallbacks"] == 1
+    np.testing.assert_allclose(again, p32, atol=1e-6)  # the float32 re-run, not NaNs

@@ -376,6 +376,7 @@ def segment(
     n = max(rep.points, 1)
     summary = {"points": rep.points, "tiles": rep.tiles, "device": rep.device, "threads": rep.threads,
                "weights": rep.weights, "tile_points": tile_points, "halo": halo, "class_counts": rep.class_counts,
+               "autocast_fallbacks": rep.autocast_fallbacks,
                "timings_s": rep.timings, "seconds_per_1e5": {k: v / n * 1e5 for k, v in rep.timings.items()},
                "inputs": inputs, "outputs": rep.outputs}
     _write_report(report, summary)

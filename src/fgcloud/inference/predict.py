@@ -81,6 +81,8 @@ class Predictor:
     #: run consecutive tiles as one batch up to this many points (0: one tile at a time); what a
     #: GPU wants (``default_batch_points``), and the same probabilities as tile by tile
     batch_points: int = 0
+    #: (device type, dtype name) for torch.autocast, None for float32, "auto": float16 on CUDA only
+    autocast: tuple[str, str] | None | str = "auto"
 
     def prepare_tile(self, core: np.ndarray, halo: np.ndarray) -> tuple[Prepared, int]:
         cfg = self.model.cfg
@@ -107,12 +109,20 @@ class Predictor:
         return probs
 
     def _logits(self, batch: dict):
-        """The fused logits of a forward pass; float16 autocast on CUDA."""
+        """The fused logits of a forward pass, under ``autocast`` when set (float16 on CUDA).
+
+        If reduced precision overflows (a non-finite logit), the pass is run again in float32 and
+        counted in ``timings["autocast_fallbacks"]``: a tile is never labelled from NaNs.
+        """
         import torch
 
-        if self.device == "cuda":
-            with torch.autocast("cuda", dtype=torch.float16):
-                return self.model(batch)["logits"]
+        mode = self.autocast if self.autocast != "auto" else default_autocast(self.device)
+        if mode is not None:
+            with torch.autocast(mode[0], dtype=getattr(torch, mode[1])):
+                logits = self.model(batch)["logits"]
+            if bool(torch.isfinite(logits).all()):
+                return logits
+            self.timings["autocast_fallbacks"] = self.timings.get("autocast_fallbacks", 0) + 1
         return self.model(batch)["logits"]
 
     def run_many(self, items: list[tuple[Prepared, int]]) -> list[np.ndarray]:
@@ -155,6 +165,11 @@ def compile_first_levels(model, levels: int = 2) -> None:
     for block in list(model.encoder)[:levels]:
         if not isinstance(block.conv, torch._dynamo.eval_frame.OptimizedModule):
             block.conv = torch.compile(block.conv, dynamic=True)
+
+
+def default_autocast(device: str) -> tuple[str, str] | None:
+    """float16 autocast on CUDA; float32 on the CPU (bfloat16 is slower than float32 on most CPUs)."""
+    return ("cuda", "float16") if device == "cuda" else None
 
 
 def default_batch_points(device: str) -> int:

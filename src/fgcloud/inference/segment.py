@@ -79,6 +79,7 @@ class SegmentReport:
     class_counts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     outputs: list = field(default_factory=list)
+    autocast_fallbacks: int = 0  # tiles re-run in float32 after a reduced-precision overflow
 
 
 def wants_compile(run: SegmentRun, device: str, n_points: int) -> bool:
@@ -139,7 +140,7 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
         prob_cols = [cols.add(f"p{i}", np.float16) for i in range(len(cmap.names))] if run.probabilities else []
         code = cols.add("code", np.uint8)
         t = time.perf_counter()
-        predictor.timings.update(prepare=0.0, network=0.0)
+        predictor.timings.update(prepare=0.0, network=0.0, autocast_fallbacks=0)
         for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
                                           on_tile=(lambda tile: progress("network", tile.n_core)) if progress else None):
             cls = probs.argmax(axis=1)
@@ -151,6 +152,7 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
         timings["segment"] = time.perf_counter() - t
         timings["prepare"] = predictor.timings["prepare"]
         timings["network"] = predictor.timings["network"]
+        report.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
         if run.split_vegetation and "vegetation" in cmap.names and "ground" in cmap.names:
             t = time.perf_counter()
             _split_vegetation(tiled, pred, code, cmap.names.index("vegetation"), cmap.names.index("ground"))
