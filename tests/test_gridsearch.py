@@ -89,3 +89,37 @@ def test_empty_and_single_point():
     one = np.zeros((1, 3), np.float32)
     assert gridsearch.radius_stats(one, 1, 4, 1.0)[0].tolist() == [0]
     assert gridsearch.radius_count(one, 4, 1.0).tolist() == [0]
+
+
+@pytest.mark.parametrize("k", [1, 5, 16])
+def test_vector_kernel_is_bit_identical_to_the_scalar_kernel(k):
+    data = _points(FIXTURES / "crop_duplicate.laz", 3000, seed=3)
+    data = np.concatenate([data, data[:100]])  # duplicates at distance 0
+    data[:, 2] -= np.float32(20.0)  # negative z: the z keys must order them too
+    n = 2500  # the rest is halo
+    grid = gridsearch._grid(data, 1.1)
+    vec = gridsearch._stats_kernel_vec(data, n, k, 1.1, *grid)
+    ref = gridsearch._stats_kernel(data, n, k, 1.1, *grid)
+    for a, b in zip(vec, ref, strict=True):
+        assert np.array_equal(a, b)
+    assert vec[0].max() == k
+
+
+def test_z_keys_order_like_the_floats_and_invert():
+    z = np.array([-np.inf, -3.5, -1e-30, -0.0, 0.0, 1e-30, 2.0, 7e5, np.inf], np.float32)
+    keys = np.array([gridsearch._zkey(v) for v in z], np.uint64)
+    assert np.all(np.diff(keys.astype(np.int64)) >= 0) and keys[3] < keys[4]  # -0 just below +0
+    back = np.array([gridsearch._zkey_inverse(np.uint32(k)) for k in keys], np.float32)
+    assert np.array_equal(back.view(np.uint32), z.view(np.uint32))
+
+
+def test_search_coords_is_one_rounding_of_the_shifted_values():
+    rng = np.random.default_rng(0)
+    core = rng.uniform(0, 1, (500, 3)) * [1e3, 1e3, 50] + [6.5e5, 6.8e6, 120.0]
+    halo = core[:40] + 0.5
+    origin = gridsearch.floor_origin(np.concatenate([core, halo]))
+    assert np.array_equal(origin, np.floor(np.concatenate([core, halo]).min(axis=0)))
+    got = gridsearch.search_coords(core, halo, origin)
+    want = (np.concatenate([core, halo]) - origin).astype(np.float32)
+    assert got.dtype == np.float32 and got.flags.c_contiguous and np.array_equal(got, want)
+    assert gridsearch.search_coords(core[:0]).shape == (0, 3)

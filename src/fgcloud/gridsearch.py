@@ -17,6 +17,12 @@ Exactness and tiling independence:
   order on the values that enter the statistics, so the sums do not depend on which of several
   tied points the scan met first. Sums run over the kept neighbours in that order, in float64.
 
+For k <= 16 (the filter's default is 16) the k nearest are kept in a sorted vector of 16 keys
+``bits(d2) << 32 | zkey`` updated branch-free per candidate (``fgcloud._llvm.scan_insert``);
+the generic kernel with a scalar insertion handles larger k and gives the same results. A query
+of the vector kernel visits the three rows of columns around it; in each row the z-windows of
+adjacent columns that touch in memory are scanned as one range.
+
 The kernels run in parallel over queries (numba ``prange``); the number of threads follows
 ``numba.set_num_threads``. Calls are serialised by a lock, because numba's fallback threading
 layer (workqueue) must not be entered from two Python threads at once.
@@ -30,6 +36,8 @@ import threading
 import numpy as np
 from numba import njit, prange
 
+from fgcloud._llvm import LANES, bits_f32, f32_bits, scan_insert
+
 _LOCK = threading.Lock()
 #: columns a grid may have per point before the cell is widened (bounds memory on sparse tiles)
 _MAX_COLUMNS_PER_POINT = 4
@@ -37,60 +45,87 @@ _MAX_COLUMNS_PER_POINT = 4
 CELLS_PER_RADIUS = 1
 
 
+@njit(parallel=True, cache=True)
+def _ranges(pts):  # pragma: no cover - compiled
+    """(d, 2) float64: the minimum and maximum of each column of the (m, d) array pts (m >= 1)."""
+    m, d = pts.shape
+    n_chunks = (m + 65535) // 65536
+    part = np.empty((n_chunks, d, 2), np.float64)
+    for ch in prange(n_chunks):
+        for j in range(d):
+            part[ch, j, 0] = pts[ch * 65536, j]
+            part[ch, j, 1] = pts[ch * 65536, j]
+        for i in range(ch * 65536, min(m, (ch + 1) * 65536)):
+            for j in range(d):
+                part[ch, j, 0] = min(part[ch, j, 0], pts[i, j])
+                part[ch, j, 1] = max(part[ch, j, 1], pts[i, j])
+    out = np.empty((d, 2), np.float64)
+    for j in range(d):
+        out[j, 0] = part[:, j, 0].min()
+        out[j, 1] = part[:, j, 1].max()
+    return out
+
+
 @njit(cache=True)
-def _build(pts, cell):  # pragma: no cover - compiled
+def _zkey(z):  # pragma: no cover - compiled
+    """An order-preserving uint32 image of a float32 (negative values reversed below positive)."""
+    b = f32_bits(z)
+    return ~b if b >> np.uint32(31) else b | np.uint32(0x80000000)
+
+
+@njit(cache=True)
+def _zkey_inverse(key):  # pragma: no cover - compiled
+    b = np.uint32(key)
+    return bits_f32(b ^ np.uint32(0x80000000) if b >> np.uint32(31) else ~b)
+
+
+@njit(parallel=True, cache=True)
+def _build(pts, cell, x0, y0, nx, ny):  # pragma: no cover - compiled
     m = pts.shape[0]
-    x0 = pts[0, 0]
-    y0 = pts[0, 1]
-    x1 = x0
-    y1 = y0
-    for i in range(m):
-        x0 = min(x0, pts[i, 0])
-        x1 = max(x1, pts[i, 0])
-        y0 = min(y0, pts[i, 1])
-        y1 = max(y1, pts[i, 1])
-    x0 = np.float64(x0)
-    y0 = np.float64(y0)
-    nx = int(math.floor((np.float64(x1) - x0) / cell)) + 1
-    ny = int(math.floor((np.float64(y1) - y0) / cell)) + 1
     col = np.empty(m, np.int64)
-    counts = np.zeros(nx * ny + 1, np.int64)
-    for i in range(m):
+    for i in prange(m):
         ix = min(int(math.floor((np.float64(pts[i, 0]) - x0) / cell)), nx - 1)
         iy = min(int(math.floor((np.float64(pts[i, 1]) - y0) / cell)), ny - 1)
-        c = ix * ny + iy
-        col[i] = c
-        counts[c + 1] += 1
+        col[i] = ix * ny + iy
+    start = np.zeros(nx * ny + 1, np.int64)
+    for i in range(m):
+        start[col[i] + 1] += 1
     for c in range(nx * ny):
-        counts[c + 1] += counts[c]
-    start = counts.copy()
+        start[c + 1] += start[c]
     order = np.empty(m, np.int64)
-    fill = counts[:-1].copy()
+    fill = start[:-1].copy()
     for i in range(m):
         c = col[i]
         order[fill[c]] = i
         fill[c] += 1
+    zs = np.empty(m, np.float32)
+    for p in prange(m):
+        zs[p] = pts[order[p], 2]
     # sort each column by z (insertion sort: columns hold tens of points)
-    for c in range(nx * ny):
-        a = start[c]
-        b = start[c + 1]
-        for p in range(a + 1, b):
-            v = order[p]
-            zv = pts[v, 2]
-            q = p - 1
-            while q >= a and pts[order[q], 2] > zv:
-                order[q + 1] = order[q]
-                q -= 1
-            order[q + 1] = v
+    n_cols = nx * ny
+    n_chunks = (n_cols + 1023) // 1024
+    for ch in prange(n_chunks):
+        for c in range(ch * 1024, min(n_cols, (ch + 1) * 1024)):
+            a = start[c]
+            for p in range(a + 1, start[c + 1]):
+                v = order[p]
+                zv = zs[p]
+                q = p - 1
+                while q >= a and zs[q] > zv:
+                    order[q + 1] = order[q]
+                    zs[q + 1] = zs[q]
+                    q -= 1
+                order[q + 1] = v
+                zs[q + 1] = zv
     xs = np.empty(m, np.float32)
     ys = np.empty(m, np.float32)
-    zs = np.empty(m, np.float32)
-    for p in range(m):
+    zkey = np.empty(m, np.uint32)
+    for p in prange(m):
         v = order[p]
         xs[p] = pts[v, 0]
         ys[p] = pts[v, 1]
-        zs[p] = pts[v, 2]
-    return order, start, xs, ys, zs, x0, y0, nx, ny
+        zkey[p] = _zkey(zs[p])
+    return order, start, xs, ys, zs, zkey
 
 
 @njit(cache=True)
@@ -103,6 +138,12 @@ def _lower(zs, a, b, z):  # pragma: no cover - compiled
         else:
             b = h
     return a
+
+
+@njit(cache=True)
+def _query(xs, ys, zs, me):  # pragma: no cover - compiled
+    """The float32 coordinates of stored point ``me`` and their float64 copies (for the pruning)."""
+    return xs[me], ys[me], zs[me], np.float64(xs[me]), np.float64(ys[me]), np.float64(zs[me])
 
 
 @njit(cache=True)
@@ -132,15 +173,18 @@ def _window(cx, cy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny):
     return _lower(zs, a, b, fz - half), b, fz + half
 
 
-@njit(parallel=True, cache=True)
-def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, x0, y0, nx, ny):  # pragma: no cover
-    count = np.zeros(n, np.int32)
-    s1 = np.zeros(n, np.float64)
-    s2 = np.zeros(n, np.float64)
-    sz = np.zeros(n, np.float64)
-    m = pts.shape[0]
+@njit(cache=True)
+def _stats_setup(n, r, cell):  # pragma: no cover - compiled
+    """The four result arrays of a stats kernel, r^2 in float32 and the pruning margin."""
+    zeros = np.zeros(n, np.float64)
     r2 = np.float32(r) * np.float32(r)
-    margin = 1e-6 * (cell + 1.0)
+    return np.zeros(n, np.int32), zeros, zeros.copy(), zeros.copy(), r2, 1e-6 * (cell + 1.0)
+
+
+@njit(parallel=True, cache=True)
+def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
+    count, s1, s2, sz, r2, margin = _stats_setup(n, r, cell)
+    m = pts.shape[0]
     n_chunks = (m + 1023) // 1024
     for ch in prange(n_chunks):
         bd = np.empty(k, np.float32)
@@ -151,12 +195,7 @@ def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, x0, 
             i = order[me]
             if i >= n:
                 continue
-            qx = xs[me]
-            qy = ys[me]
-            qz = zs[me]
-            fx = np.float64(qx)
-            fy = np.float64(qy)
-            fz = np.float64(qz)
+            qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
             ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
             iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
             cnt = 0
@@ -214,8 +253,123 @@ def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, x0, 
     return count, s1, s2, sz
 
 
+#: adjacent column windows of a row closer than this many points are scanned as one range
+_MERGE_GAP = 4
+
+
 @njit(parallel=True, cache=True)
-def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, x0, y0, nx, ny):  # pragma: no cover
+def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
+    """``_stats_kernel`` for k <= LANES on a grid of cells >= r, with the vector buffer.
+
+    Columns are visited row by row (dx = 0, -1, +1), each row's three columns (dy = -1, 0, +1)
+    lying next to each other in memory. A column is skipped when its x-y rectangle is beyond the
+    current bound; otherwise its z-window ``[first, end)`` comes from pointers kept from the
+    previous query of the same column (queries run in storage order: by column, then by z), so
+    it moves a step or two instead of a binary search.
+    """
+    count, s1, s2, sz, r2, margin = _stats_setup(n, r, cell)
+    m = pts.shape[0]
+    sentinel = (np.uint64(f32_bits(r2)) + np.uint64(1)) << np.uint64(32)
+    n_chunks = (m + 1023) // 1024
+    for ch in prange(n_chunks):
+        keys = np.empty(LANES, np.uint64)
+        lo = np.full(9, -1, np.int64)
+        up = np.full(9, -1, np.int64)
+        gx = np.zeros(3)
+        gy = np.zeros(3)
+        last = -1
+        ix = iy = 0
+        for me in range(ch * 1024, min(m, (ch + 1) * 1024)):
+            i = order[me]
+            if i >= n:
+                continue
+            qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
+            if not (start[last] <= me < start[last + 1]) or last < 0:
+                ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
+                iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+                last = ix * ny + iy
+                for t in range(9):
+                    lo[t] = -1
+                    up[t] = -1
+            keys[:] = sentinel
+            bound = np.float64(r2)
+            xl = x0 + ix * cell
+            yl = y0 + iy * cell
+            gx[1] = max(fx - xl - margin, 0.0)
+            gx[2] = max(xl + cell - fx - margin, 0.0)
+            gy[0] = max(fy - yl - margin, 0.0)
+            gy[2] = max(yl + cell - fy - margin, 0.0)
+            for row in range(3):
+                cx = ix + (0 if row == 0 else (-1 if row == 1 else 1))
+                gx2 = gx[row] * gx[row]
+                if cx < 0 or cx >= nx or gx2 > bound:
+                    continue
+                first = -1
+                end = -1
+                for dy in range(3):
+                    cy = iy + dy - 1
+                    g2 = gx2 + gy[dy] * gy[dy]
+                    if cy < 0 or cy >= ny or g2 > bound:
+                        continue
+                    c = cx * ny + cy
+                    a = start[c]
+                    b = start[c + 1]
+                    if a == b:
+                        continue
+                    half = math.sqrt(bound - g2) + margin
+                    zlo = fz - half
+                    zhi = fz + half
+                    t = row * 3 + dy
+                    p = lo[t]
+                    if p < 0:
+                        p = _lower(zs, a, b, zlo)
+                    else:
+                        while p > a and np.float64(zs[p - 1]) >= zlo:
+                            p -= 1
+                        while p < b and np.float64(zs[p]) < zlo:
+                            p += 1
+                    lo[t] = p
+                    e = max(up[t], p)
+                    while e > p and np.float64(zs[e - 1]) > zhi:
+                        e -= 1
+                    while e < b and np.float64(zs[e]) <= zhi:
+                        e += 1
+                    up[t] = e
+                    if e == p:
+                        continue
+                    if first >= 0 and p - end <= _MERGE_GAP:
+                        end = e
+                        continue
+                    if first >= 0:
+                        scan_insert(keys, xs, ys, zs, zkey, first, end, me, qx, qy, qz)
+                    first = p
+                    end = e
+                if first >= 0:
+                    scan_insert(keys, xs, ys, zs, zkey, first, end, me, qx, qy, qz)
+                    if keys[k - 1] < sentinel:
+                        bound = min(bound, np.float64(bits_f32(np.uint32(keys[k - 1] >> np.uint64(32)))))
+            a1 = 0.0
+            a2 = 0.0
+            az = 0.0
+            cnt = 0
+            for q in range(k):
+                key = keys[q]
+                if key >= sentinel:
+                    break
+                d = np.float64(np.float32(math.sqrt(bits_f32(np.uint32(key >> np.uint64(32))))))
+                a1 += d
+                a2 += d * d
+                az += np.float64(_zkey_inverse(np.uint32(key & np.uint64(0xFFFFFFFF))))
+                cnt += 1
+            count[i] = cnt
+            s1[i] = a1
+            s2[i] = a2
+            sz[i] = az
+    return count, s1, s2, sz
+
+
+@njit(parallel=True, cache=True)
+def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
     count = np.zeros(n, np.int32)
     m = pts.shape[0]
     r2 = np.float32(r) * np.float32(r)
@@ -227,12 +381,7 @@ def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, x0, 
             i = order[me]
             if i >= n:
                 continue
-            qx = xs[me]
-            qy = ys[me]
-            qz = zs[me]
-            fx = np.float64(qx)
-            fy = np.float64(qy)
-            fz = np.float64(qz)
+            qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
             ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
             iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
             cnt = 0
@@ -262,18 +411,59 @@ def _offsets(steps: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _grid(data: np.ndarray, radius: float, steps: int = CELLS_PER_RADIUS):
-    """(cell, offsets x, offsets y, grid arrays...) for a search of ``radius`` over ``data``."""
+    """(cell, offsets x, offsets y, order, start, xs, ys, zs, zkey, x0, y0, nx, ny) for a search
+    of ``radius`` over ``data``."""
     m = len(data)
-    lo, hi = data[:, :2].min(axis=0).astype(np.float64), data[:, :2].max(axis=0).astype(np.float64)
-    area = float(np.prod(hi - lo + radius))
+    (x0, x1), (y0, y1) = _ranges(data)[:2]
+    area = (x1 - x0 + radius) * (y1 - y0 + radius)
     cell = float(radius) / steps
     wide = math.sqrt(area / (_MAX_COLUMNS_PER_POINT * m))
     if wide > cell:  # sparse tile: fewer, wider columns (any cell >= r / steps keeps the window exact)
         steps = max(1, math.floor(float(radius) / wide))
         cell = max(wide, float(radius) / steps)
     offx, offy = _offsets(steps)
-    return (cell, offx, offy, *_build(data, cell))
+    nx = int(math.floor((x1 - x0) / cell)) + 1
+    ny = int(math.floor((y1 - y0) / cell)) + 1
+    return (cell, offx, offy, *_build(data, cell, x0, y0, nx, ny), x0, y0, nx, ny)
 
+
+@njit(parallel=True, cache=True)
+def _fill_f32(values, origin, out, row0, j):  # pragma: no cover - compiled
+    for i in prange(values.shape[0]):
+        out[row0 + i, j] = np.float32(values[i] - origin)
+
+
+def floor_origin(xyz: np.ndarray) -> np.ndarray:
+    """The floored per-axis minimum of (n, 3) float64 points (zeros when there are none)."""
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    return np.floor(_ranges(xyz)[:, 0]) if len(xyz) else np.zeros(3)
+
+
+def search_coords(core, halo=None, origin: np.ndarray | None = None) -> np.ndarray:
+    """``core`` then ``halo`` minus ``origin``, as one contiguous (n + h, 3) float32 array: the
+    coordinates every kernel here searches.
+
+    core, halo : (n, 3) float64 metres, or three (n,) columns x, y, z (e.g. fields of a tile's
+        record array, so that no (n, 3) copy is made first).
+    Each value is the float64 difference rounded once to float32, exactly as
+    ``(xyz - origin).astype(np.float32)``.
+    """
+    parts = [_columns(core)] + ([] if halo is None else [_columns(halo)])
+    origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    out = np.empty((sum(len(p[0]) for p in parts), 3), np.float32)
+    row = 0
+    for cols in parts:
+        for j in range(3):
+            _fill_f32(cols[j], float(origin[j]), out, row, j)
+        row += len(cols[0])
+    return out
+
+
+def _columns(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if isinstance(xyz, tuple | list):
+        return tuple(np.asarray(c, dtype=np.float64) for c in xyz)
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    return xyz[:, 0], xyz[:, 1], xyz[:, 2]
 
 def radius_stats(data: np.ndarray, n: int, k: int, radius: float) -> tuple[np.ndarray, ...]:
     """Statistics of the up to ``k`` nearest neighbours within ``radius`` of ``data[:n]``.
@@ -289,8 +479,10 @@ def radius_stats(data: np.ndarray, n: int, k: int, radius: float) -> tuple[np.nd
         z = np.zeros(n, np.float64)
         return np.zeros(n, np.int32), z, z.copy(), z.copy()
     grid = _grid(data, radius)
+    # the vector kernel needs the 3 x 3 window of a grid with cells >= radius
+    kernel = _stats_kernel_vec if k <= LANES and len(grid[1]) == 9 else _stats_kernel
     with _LOCK:
-        return _stats_kernel(data, n, int(k), float(radius), *grid)
+        return kernel(data, n, int(k), float(radius), *grid)
 
 
 def radius_count(data: np.ndarray, k: int, radius: float, n: int | None = None) -> np.ndarray:

@@ -25,8 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.gridsearch import radius_stats
-from fgcloud.neighbors import as_search_coords
+from fgcloud.gridsearch import floor_origin, radius_stats, search_coords
 
 #: codes of ``classify``
 KEPT, ISOLATED, GAUSSIAN = 0, 1, 2
@@ -84,16 +83,19 @@ class LocalStats:
     dz: np.ndarray
 
 
-def local_statistics(core_xyz: np.ndarray, halo_xyz: np.ndarray, cfg: FilterConfig) -> LocalStats:
+def local_statistics(core_xyz: np.ndarray, halo_xyz: np.ndarray, cfg: FilterConfig,
+                     origin: np.ndarray | None = None) -> LocalStats:
     """Neighbour counts and distances of the core points, searched among core + halo.
 
-    core_xyz, halo_xyz : (n, 3), (h, 3) float64 metres, relative to the cloud origin.
+    core_xyz, halo_xyz : (n, 3), (h, 3) float64 metres (or tuples of x, y, z columns), relative to
+        the cloud origin (or to be shifted by ``origin`` first: the shift and the float32 rounding
+        happen in one pass, ``fgcloud.gridsearch.search_coords``).
     One compiled pass (``fgcloud.gridsearch.radius_stats``) gives the count, the sums of the
     distances and of their squares, and the sum of the neighbours' z; nothing of size n x k is
     materialised.
     """
-    n = len(core_xyz)
-    data = as_search_coords(*np.concatenate([core_xyz, halo_xyz]).T)
+    n = len(core_xyz[0]) if isinstance(core_xyz, tuple) else len(core_xyz)
+    data = search_coords(core_xyz, halo_xyz, origin)
     count, s1, s2, sz = radius_stats(data, n, cfg.k, cfg.radius)
     if cfg.statistic != "pair":
         s2 = np.zeros(n)
@@ -175,8 +177,6 @@ def filter_array(xyz: np.ndarray, cfg: FilterConfig) -> tuple[np.ndarray, Gaussi
     the cloud origin, which is the same floor of the minimum over the header bounds.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
-    if len(xyz):
-        xyz = xyz - np.floor(xyz.min(axis=0))
-    stats = local_statistics(xyz, np.empty((0, 3)), cfg)
+    stats = local_statistics(xyz, np.empty((0, 3)), cfg, origin=floor_origin(xyz))
     model = fit_model(stats.count, stats.mean_distance, stats.sum_sq, cfg)
     return classify(stats.count, stats.mean_distance, model, cfg), model, stats

@@ -109,9 +109,7 @@ def auto_radius(density: float) -> float:
 def filter_tile(tile: Tile, cfg: FilterConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pass-1 job: (index, count, mean distance, sum of squares, dz) of the tile's core points."""
     core, halo = tile.load()
-    xyz = np.stack([core["x"], core["y"], core["z"]], axis=1)
-    hxyz = np.stack([halo["x"], halo["y"], halo["z"]], axis=1)
-    st = local_statistics(xyz, hxyz, cfg)
+    st = local_statistics((core["x"], core["y"], core["z"]), (halo["x"], halo["y"], halo["z"]), cfg)
     return core["index"], st.count, st.mean_distance, st.sum_sq, st.dz
 
 

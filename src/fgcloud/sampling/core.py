@@ -15,8 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.gridsearch import radius_count
-from fgcloud.neighbors import as_search_coords
+from fgcloud.gridsearch import radius_count, search_coords
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
@@ -50,7 +49,7 @@ def ids_keys(index: np.ndarray, density: np.ndarray, seed: int) -> np.ndarray:
 
 def local_density(xyz: np.ndarray, halo_xyz: np.ndarray, radius: float, k: int) -> np.ndarray:
     """N^r: neighbours within ``radius`` (capped at ``k``) of each point of ``xyz``. (n,) int32."""
-    data = as_search_coords(*np.concatenate([xyz, halo_xyz]).T)
+    data = search_coords(xyz, halo_xyz)
     return radius_count(data, k, radius, n=len(xyz))
 
 
