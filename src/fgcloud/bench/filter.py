@@ -8,7 +8,8 @@ What each figure includes:
 * ``open3d``: ``remove_radius_outlier(nb_points=3, radius=r)`` then
   ``remove_statistical_outlier(nb_neighbors=16, std_ratio=4)`` on the same points (what a
   user of Open3D runs for the same two tests), including building the Open3D cloud.
-* ``end_to_end`` (optional): ``run_filter`` on a LAZ file of that size (read, tile, filter,
+* ``end_to_end`` (optional): ``run_filter`` with the CLI defaults (one process; the compiled search
+  uses every core) on a LAZ file of that size (read, tile, filter,
   write), with its per-stage split.
 """
 
@@ -67,6 +68,6 @@ def _end_to_end(inputs: list[Path], n: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="fgcloud-bench-") as tmp:
         src = Path(tmp) / "in.laz"
         replicate(inputs, src, n)
-        report = run_filter([open_cloud(src)], str(Path(tmp) / "out.laz"), None, FilterRun(jobs=2),
+        report = run_filter([open_cloud(src)], str(Path(tmp) / "out.laz"), None, FilterRun(),
                             radius_auto=True, base_cfg={})
     return {k: v / n * 1e6 for k, v in report.timings.items()} | {"unit": "s per 1e6 points"}

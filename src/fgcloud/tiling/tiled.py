@@ -234,12 +234,16 @@ class TiledCloud:
                 for rec in source:
                     if out is not None:
                         out.write(rec.array.tobytes())
-                    block = to_block(rec, self.factors[k], self.origin, 0)
-                    ix, iy = self.grid.cells(block["x"], block["y"])
+                    f = self.factors[k]
+                    ix, iy = self.grid.cells(np.asarray(rec.x) * f[0] - self.origin[0],
+                                             np.asarray(rec.y) * f[0] - self.origin[1])
                     self.histogram += np.bincount(
                         ix * self.grid.ny + iy, minlength=self.grid.nx * self.grid.ny
                     ).reshape(self.grid.nx, self.grid.ny)
-                    self.intensity_histogram += np.bincount(block["intensity"], minlength=1 << 16)
+                    if "intensity" in rec.point_format.dimension_names:
+                        self.intensity_histogram += np.bincount(np.asarray(rec["intensity"]), minlength=1 << 16)
+                    else:
+                        self.intensity_histogram[0] += len(rec)
                     if progress:
                         progress("read", len(rec))
             finally:
@@ -347,14 +351,14 @@ def _append_grouped(block: np.ndarray, tile: np.ndarray, paths: list[Path], coun
         return
     order = np.argsort(tile, kind="stable")
     tile_sorted = tile[order]
+    grouped = block[order]  # one gather; each tile's points are then one contiguous slice
     starts = np.flatnonzero(np.r_[True, tile_sorted[1:] != tile_sorted[:-1]])
     ends = np.r_[starts[1:], len(order)]
     for s, e in zip(starts, ends, strict=True):
         t = int(tile_sorted[s])
         with open(paths[t], "ab") as f:
-            f.write(block[order[s:e]].tobytes())
+            f.write(memoryview(grouped[s:e]))
         counts[t] += e - s
-    return
 
 
 def workdir_for(base: str | os.PathLike[str] | None) -> Path:
