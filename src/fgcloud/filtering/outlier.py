@@ -23,6 +23,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from numba import njit, prange
 
 from fgcloud.errors import OptionError
 from fgcloud.gridsearch import floor_origin, radius_stats, search_coords
@@ -99,10 +100,24 @@ def local_statistics(core_xyz: np.ndarray, halo_xyz: np.ndarray, cfg: FilterConf
     count, s1, s2, sz = radius_stats(data, n, cfg.k, cfg.radius)
     if cfg.statistic != "pair":
         s2 = np.zeros(n)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = s1 / count
-        dz = (data[:n, 2].astype(np.float64) - sz / count).astype(np.float32)
+    mean, dz = _mean_and_dz(count, s1, sz, data[:, 2])
     return LocalStats(count, mean, s2, dz)
+
+
+@njit(parallel=True, cache=True)
+def _mean_and_dz(count, s1, sz, z):  # pragma: no cover - compiled
+    """s1 / count and float32(z - sz / count) per point (NaN where count is 0), in one pass."""
+    n = count.shape[0]
+    mean = np.empty(n, np.float64)
+    dz = np.empty(n, np.float32)
+    for i in prange(n):
+        if count[i] == 0:
+            mean[i] = np.nan
+            dz[i] = np.nan
+        else:
+            mean[i] = s1[i] / count[i]
+            dz[i] = np.float32(np.float64(z[i]) - sz[i] / count[i])
+    return mean, dz
 
 
 @dataclass(frozen=True)
