@@ -91,18 +91,20 @@ def test_empty_and_single_point():
     assert gridsearch.radius_count(one, 4, 1.0).tolist() == [0]
 
 
-@pytest.mark.parametrize("k", [1, 5, 16])
-def test_vector_kernel_is_bit_identical_to_the_scalar_kernel(k):
+@pytest.mark.parametrize("k,r", [(1, 1.1), (5, 1.1), (16, 1.1), (16, 4.0)])
+def test_vector_kernel_is_bit_identical_to_the_scalar_kernel(k, r):
     data = _points(FIXTURES / "crop_duplicate.laz", 3000, seed=3)
     data = np.concatenate([data, data[:100]])  # duplicates at distance 0
     data[:, 2] -= np.float32(20.0)  # negative z: the z keys must order them too
     n = 2500  # the rest is halo
-    grid = gridsearch._grid(data, 1.1)
-    vec = gridsearch._stats_kernel_vec(data, n, k, 1.1, *grid)
-    ref = gridsearch._stats_kernel(data, n, k, 1.1, *grid)
+    grid = gridsearch._grid(data, r)
+    vec = gridsearch._stats_kernel_vec(data, n, k, r, *grid)
+    ref = gridsearch._stats_kernel(data, n, k, r, *grid)
     for a, b in zip(vec, ref, strict=True):
         assert np.array_equal(a, b)
     assert vec[0].max() == k
+    if r > 2:  # wide columns: the dense-column path (nearest in z first) runs
+        assert np.diff(grid[4]).max() > gridsearch._DENSE_COLUMN
 
 
 def test_z_keys_order_like_the_floats_and_invert():

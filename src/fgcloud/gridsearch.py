@@ -101,12 +101,18 @@ def _build(pts, cell, x0, y0, nx, ny):  # pragma: no cover - compiled
     zs = np.empty(m, np.float32)
     for p in prange(m):
         zs[p] = pts[order[p], 2]
-    # sort each column by z (insertion sort: columns hold tens of points)
+    # sort each column by z, stably (insertion sort: columns hold tens of points; merge sort for
+    # the tall ones, walls or very dense scans)
     n_cols = nx * ny
     n_chunks = (n_cols + 1023) // 1024
     for ch in prange(n_chunks):
         for c in range(ch * 1024, min(n_cols, (ch + 1) * 1024)):
             a = start[c]
+            if start[c + 1] - a > 64:
+                o = np.argsort(zs[a : start[c + 1]], kind="mergesort")
+                order[a : start[c + 1]] = order[a : start[c + 1]][o]
+                zs[a : start[c + 1]] = zs[a : start[c + 1]][o]
+                continue
             for p in range(a + 1, start[c + 1]):
                 v = order[p]
                 zv = zs[p]
@@ -255,6 +261,11 @@ def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey
 
 #: adjacent column windows of a row closer than this many points are scanned as one range
 _MERGE_GAP = 4
+#: in a column of more than _DENSE_COLUMN points (a wall, a trunk, a very dense scan) a query
+#: first scans the _SEED_HALF points either side of itself (its nearest in z), so that the bound
+#: is tight before any wide window
+_DENSE_COLUMN = 48
+_SEED_HALF = 16
 
 
 @njit(parallel=True, cache=True)
@@ -293,6 +304,14 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
                     up[t] = -1
             keys[:] = sentinel
             bound = np.float64(r2)
+            c0 = ix * ny + iy
+            dense = start[c0 + 1] - start[c0] > _DENSE_COLUMN
+            near_a = max(start[c0], me - _SEED_HALF)
+            near_b = min(start[c0 + 1], me + _SEED_HALF + 1)
+            if dense:
+                scan_insert(keys, xs, ys, zs, zkey, near_a, near_b, me, qx, qy, qz)
+                if keys[k - 1] < sentinel:
+                    bound = min(bound, np.float64(bits_f32(np.uint32(keys[k - 1] >> np.uint64(32)))))
             xl = x0 + ix * cell
             yl = y0 + iy * cell
             gx[1] = max(fx - xl - margin, 0.0)
@@ -335,6 +354,15 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
                     while e < b and np.float64(zs[e]) <= zhi:
                         e += 1
                     up[t] = e
+                    if t == 1 and dense:  # the own column: what the first scan did not cover, unmerged
+                        if first >= 0:
+                            scan_insert(keys, xs, ys, zs, zkey, first, end, me, qx, qy, qz)
+                            first = -1
+                        if p < near_a:
+                            scan_insert(keys, xs, ys, zs, zkey, p, near_a, me, qx, qy, qz)
+                        if e > near_b:
+                            scan_insert(keys, xs, ys, zs, zkey, max(p, near_b), e, me, qx, qy, qz)
+                        continue
                     if e == p:
                         continue
                     if first >= 0 and p - end <= _MERGE_GAP:
