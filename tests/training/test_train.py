@@ -14,7 +14,7 @@ from fgcloud.errors import InputError, OptionError
 from fgcloud.inference.predict import DEFAULT_CLASS_MAP
 from fgcloud.models.fgnet import create_model
 from fgcloud.models.weights import load_checkpoint, load_model
-from fgcloud.training.trainer import load_config, load_labelled
+from fgcloud.training.trainer import crop_keep, load_config, load_labelled, random_crop
 from tests.conftest import SAMPLE
 
 runner = CliRunner()
@@ -60,6 +60,28 @@ def test_label_fraction_hides_labels():
     seen = (tenth.labels >= 0).sum() / (full.labels >= 0).sum()
     assert 0.08 < seen < 0.12
     assert np.array_equal(tenth.labels[tenth.labels >= 0], full.labels[tenth.labels >= 0])
+
+
+def test_decimated_crops_cover_a_wider_area_at_lower_density(tmp_path):
+    cloud = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP)  # a real 60,653-point IGN tile
+    rng = np.random.default_rng(3)
+    dense, dense_lab = random_crop(cloud, 2000, rng)
+    thin, thin_lab = random_crop(cloud, 2000, rng, keep=0.1)
+    assert len(dense) == len(thin) == 2000
+    area = lambda b: np.ptp(b["x"]) * np.ptp(b["y"])  # noqa: E731
+    assert area(thin) > 5 * area(dense)  # ~10x the area for the same number of points
+    # labels stay with their points, and every point is a real point of the file, once
+    rows = np.searchsorted(cloud.block["index"], thin["index"])
+    assert np.array_equal(cloud.labels[rows], thin_lab) and len(np.unique(thin["index"])) == 2000
+    # decimate = 0 never draws from the generator: old recipes reproduce exactly
+    cfg = load_config(write_config(tmp_path))
+    a, b = np.random.default_rng(0), np.random.default_rng(0)
+    assert crop_keep(cfg, a) == 1.0 and a.random() == b.random()
+    cfg = load_config(write_config(tmp_path, extra="decimate = 1.0\ndecimate_min = 0.05"))
+    keeps = [crop_keep(cfg, rng) for _ in range(200)]
+    assert 0.05 <= min(keeps) < 0.1 and max(keeps) <= 1.0
+    with pytest.raises(OptionError, match="decimate"):
+        load_config(write_config(tmp_path, extra="decimate = 2.0"))
 
 
 def test_fine_tune_to_other_class_count(tmp_path):

@@ -48,6 +48,10 @@ class TrainConfig:
     scale: tuple[float, float] = (0.85, 1.15)
     jitter: float = 0.01
     label_fraction: float = 1.0
+    #: share of crops thinned to a lower density: such a crop keeps a random fraction f of its points,
+    #: f log-uniform in [decimate_min, 1], over an area 1/f times larger (same crop_points)
+    decimate: float = 0.0
+    decimate_min: float = 0.02
     file_sampling: str = "uniform"  # or "size": pick training files in proportion to their points
     class_weights: str = "sqrt_inv"  # CE weights ~ 1/sqrt(class share), capped; or "none"
     seed: int = 0
@@ -90,6 +94,9 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         raise OptionError(f"{path}: [data] train lists no files")
     if not 0 < cfg.label_fraction <= 1:
         raise OptionError(f"--label-fraction must be in (0, 1] (got {cfg.label_fraction})")
+    if not (0 <= cfg.decimate <= 1 and 0 < cfg.decimate_min <= 1):
+        raise OptionError(f"{path}: decimate must be in [0, 1] and decimate_min in (0, 1] "
+                          f"(got {cfg.decimate}, {cfg.decimate_min})")
     return cfg
 
 
@@ -122,15 +129,30 @@ def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, s
     return LabelledCloud(cloud.name, block, lab, intensity_scale(block["intensity"]))
 
 
-def random_crop(cloud: LabelledCloud, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The ``n`` points nearest in xy to a random labelled point (all points if fewer)."""
-    if len(cloud.block) <= n:
-        return cloud.block.copy(), cloud.labels.copy()
-    valid = np.flatnonzero(cloud.labels >= 0)
-    c = cloud.block[rng.choice(valid) if len(valid) else rng.integers(len(cloud.block))]
-    d2 = (cloud.block["x"] - c["x"]) ** 2 + (cloud.block["y"] - c["y"]) ** 2
-    sel = np.sort(np.argpartition(d2, n)[:n])
+def random_crop(cloud: LabelledCloud, n: int, rng: np.random.Generator,
+                keep: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n / keep`` points nearest in xy to a random labelled point (all points if fewer), of
+    which a random ``n`` are kept when ``keep < 1`` (the same place at a lower density)."""
+    m = min(len(cloud.block), math.ceil(n / keep))
+    if len(cloud.block) <= m:
+        sel = np.arange(len(cloud.block))
+    else:
+        valid = np.flatnonzero(cloud.labels >= 0)
+        c = cloud.block[rng.choice(valid) if len(valid) else rng.integers(len(cloud.block))]
+        d2 = (cloud.block["x"] - c["x"]) ** 2 + (cloud.block["y"] - c["y"]) ** 2
+        sel = np.argpartition(d2, m)[:m]
+    if keep < 1.0 and len(sel) > n:
+        sel = rng.choice(sel, n, replace=False)
+    sel = np.sort(sel)
     return cloud.block[sel].copy(), cloud.labels[sel].copy()
+
+
+def crop_keep(cfg: TrainConfig, rng: np.random.Generator) -> float:
+    """The kept fraction of the next training crop: 1, or with probability ``cfg.decimate`` a
+    log-uniform draw in [decimate_min, 1]."""
+    if cfg.decimate <= 0 or rng.random() >= cfg.decimate:
+        return 1.0
+    return float(math.exp(rng.uniform(math.log(cfg.decimate_min), 0.0)))
 
 
 def augment(block: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
@@ -242,7 +264,7 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
             crops = []
             for _ in range(cfg.batch_crops):
                 cloud = clouds[rng.choice(len(clouds), p=weights)]
-                block, labels = random_crop(cloud, cfg.crop_points, rng)
+                block, labels = random_crop(cloud, cfg.crop_points, rng, crop_keep(cfg, rng))
                 if (labels >= 0).sum() == 0:
                     continue
                 block = augment(block, cfg, rng)
