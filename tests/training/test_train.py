@@ -54,6 +54,18 @@ def test_short_training_run_and_resume(tmp_path):
     assert len(load_model(run / "last.pt")[2]["history"]) == 3
 
 
+def test_swa_averages_the_last_epochs(tmp_path):
+    cfg = write_config(tmp_path, epochs=3, extra="swa_epochs = 2")
+    res = runner.invoke(app, ["train", "--config", str(cfg)])
+    assert res.exit_code == 0, res.output
+    run = tmp_path / "run"
+    swa, _, state = load_model(run / "swa.pt")
+    last, _, _ = load_model(run / "last.pt")
+    assert state["swa"]["epochs_averaged"] == 2 and "val_miou" in state["swa"]
+    w_swa, w_last = swa.stem[0].weight, last.stem[0].weight
+    assert not torch.equal(w_swa, w_last) and torch.isfinite(w_swa).all()
+
+
 def test_label_fraction_hides_labels():
     full = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP)
     tenth = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP, label_fraction=0.1, seed=0)

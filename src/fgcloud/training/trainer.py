@@ -52,6 +52,9 @@ class TrainConfig:
     #: f log-uniform in [decimate_min, 1], over an area 1/f times larger (same crop_points)
     decimate: float = 0.0
     decimate_min: float = 0.02
+    #: average the weights (and BatchNorm statistics) of the last this many epochs into swa.pt
+    #: (0: off); the averaged model is validated like an epoch
+    swa_epochs: int = 0
     file_sampling: str = "uniform"  # or "size": pick training files in proportion to their points
     class_weights: str = "sqrt_inv"  # CE weights ~ 1/sqrt(class share), capped; or "none"
     seed: int = 0
@@ -251,6 +254,7 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
     total_steps = cfg.epochs * cfg.steps_per_epoch
     gen = torch.Generator().manual_seed(cfg.seed)
     t0 = time.perf_counter()
+    swa = None
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
         losses, skipped = [], 0
@@ -290,6 +294,8 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
             model.eval()
             res = evaluate_clouds(model, class_map, [open_cloud(p) for p in cfg.val])
             metrics.update({"val_miou": res["miou"], "val_oa": res["oa"], "val_per_class": res["per_class"]})
+        if cfg.swa_epochs and epoch >= cfg.epochs - cfg.swa_epochs:
+            swa = _accumulate(swa if epoch > cfg.epochs - cfg.swa_epochs else None, model)
         history.append(metrics)
         score = metrics.get("val_miou", -metrics["loss"])
         meta = {"train_config": cfg.to_dict(), "history": history, "epoch": epoch, "best": max(best, score)}
@@ -299,6 +305,8 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
             save_checkpoint(out_dir / "best.pt", model, class_map, meta)
         log(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items()
                         if k != "val_per_class"}))
+    if cfg.swa_epochs and swa is not None:
+        _save_average(model, swa, cfg, class_map, history, out_dir / "swa.pt", log)
     # final model: last weights with BatchNorm statistics recomputed, kept if it validates better
     recalibrate_batchnorm(model, clouds, cfg, seed=cfg.seed)
     final = {"epoch": cfg.epochs - 1, "recalibrated": True}
@@ -314,3 +322,37 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False,
         best = final["val_miou"]
     (out_dir / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     return {"history": history, "best": best}
+
+
+def _accumulate(acc: dict | None, model) -> dict:
+    """Running sums of the model's floating-point state (weights and BatchNorm statistics)."""
+    state = model.state_dict()
+    if acc is None:
+        return {"n": 1, "sum": {k: v.detach().clone().double() for k, v in state.items() if v.is_floating_point()}}
+    for k, v in acc["sum"].items():
+        v += state[k].detach().double()
+    acc["n"] += 1
+    return acc
+
+
+def _save_average(model, swa: dict, cfg: TrainConfig, class_map: ClassMap, history: list, path: Path,
+                  log: Callable[[str], None]) -> None:
+    """Write the average of the accumulated epochs to ``path`` (the model itself is restored)."""
+    import copy
+
+    from fgcloud.evaluation.metrics import evaluate_clouds
+    from fgcloud.models.weights import save_checkpoint
+
+    avg = copy.deepcopy(model)
+    state = avg.state_dict()
+    for k, v in swa["sum"].items():
+        state[k].copy_((v / swa["n"]).to(state[k].dtype))
+    avg.eval()
+    info = {"epochs_averaged": swa["n"]}
+    if cfg.val:
+        res = evaluate_clouds(avg, class_map, [open_cloud(p) for p in cfg.val])
+        info.update({"val_miou": res["miou"], "val_oa": res["oa"], "val_per_class": res["per_class"]})
+    save_checkpoint(path, avg, class_map, {"train_config": cfg.to_dict(), "history": history, "swa": info,
+                                           "epoch": cfg.epochs - 1})
+    log(json.dumps({"swa": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info.items()
+                            if k != "val_per_class"}}))
