@@ -56,6 +56,12 @@ Jobs = Annotated[int, typer.Option("--jobs", "-j", help="Worker processes over t
 TilePoints = Annotated[int, typer.Option("--tile-points", help="Maximum core points per tile.")]
 TmpDir = Annotated[Optional[str], typer.Option("--tmp-dir", help="Folder for spill files (default: system temp).")]
 ReportOpt = Annotated[Optional[Path], typer.Option("--report", help="Write a JSON report (config, counts, timings).")]
+BoundsOpt = Annotated[Optional[str], typer.Option(
+    "--bounds", metavar="XMIN,YMIN,XMAX,YMAX", help="Crop first: keep only the points in this box (the input's CRS "
+    "units, edges included).")]
+PolygonOpt = Annotated[Optional[str], typer.Option(
+    "--polygon", metavar="FILE.geojson", help="Crop first: keep only the points inside the (Multi)Polygons of this "
+    "GeoJSON file (the input's CRS, boundary included).")]
 
 
 CatalogOpt = Annotated[Optional[CatalogMode], typer.Option(
@@ -151,9 +157,11 @@ def expand_inputs(inputs: list[str]) -> list[str]:
 
 def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str], output: str, *, catalog, resume: bool,
             force: bool, tmp_dir: str | None, report: Path | None, tile_points: int, quiet: bool, single,
-            executor: str = "local", scheduler: str = "local:2", retries: int = 2):
+            executor: str = "local", scheduler: str = "local:2", retries: int = 2, crop=None):
     """Run a command over its inputs: one cloud (``single(clouds, progress, merge)``), several files as a
     catalog (one output each, neighbours as context, resumable; in this process or on Dask), or merged.
+    ``crop`` (``--bounds``/``--polygon``) crops every input first; a catalog leaves out the files whose
+    header box is outside it and crops the others in its file jobs.
     Returns the single run's report, or None after a catalog run (whose summary is printed here)."""
     from fgcloud.io import open_clouds
     from fgcloud.runner.catalog import options_key, run_catalog
@@ -167,8 +175,22 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
         raise OptionError("--executor dask runs a catalog (several inputs, --catalog per-file) file by file")
     if mode == "per-file" and output == "-":
         raise OptionError("-o -: a catalog writes one file per input into a folder; give -o FOLDER")
-    with open_clouds(paths, tmp_dir) as clouds:
+    with open_clouds(paths, tmp_dir, crop=crop if mode != "per-file" else None) as clouds:
+        outside = []
+        if crop is not None and mode == "per-file":
+            from fgcloud.io.crop import meets
+
+            outside = [c for c in clouds if not meets(c, crop)]
+            clouds = [c for c in clouds if meets(c, crop)]
+            if not clouds:
+                raise InputError(f"no input's header box meets {crop.describe()} ({len(outside)} files)")
+            if outside and not quiet:
+                say(f"fgcloud {command}: {len(outside)} of {len(outside) + len(clouds)} files lie outside "
+                    f"{crop.describe()} (header boxes): left out")
         total = sum(c.point_count for c in clouds)
+        if crop is not None and mode != "per-file" and total == 0:
+            raise InputError(clouds[0].warnings.pop() if len(clouds) == 1 else
+                             f"no point of the {len(clouds)} inputs lies inside {crop.describe()}")
         with stage_progress(total, quiet) as progress:
             if mode != "per-file":
                 rep = single(clouds, progress, mode == "merge")
@@ -184,8 +206,8 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
                     runner = DaskExecutor(scheduler, retries, log=None if quiet else say)
                 try:
                     options = PipelineOptions(tile_points=tile_points, force=force, tmp_dir=tmp_dir)
-                    rep = run_catalog(clouds, output, stage_args, options, key=options_key(stage_args),
-                                      resume=resume, progress=progress, executor=runner)
+                    rep = run_catalog(clouds, output, stage_args, options, key=options_key(stage_args, crop),
+                                      resume=resume, progress=progress, executor=runner, crop=crop)
                 finally:
                     if runner is not None:
                         runner.close()
@@ -206,6 +228,15 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
 
 def _v(value):
     return getattr(value, "value", value)
+
+
+def parse_crop(bounds: str | None, polygon: str | None):
+    """The ``--bounds``/``--polygon`` crop (``fgcloud.io.crop.Crop``), or None."""
+    if bounds is None and polygon is None:
+        return None
+    from fgcloud.io.crop import parse_crop as parse
+
+    return parse(bounds, polygon)
 
 
 def warn(clouds, command: str) -> None:
@@ -247,6 +278,8 @@ def stats(
     files: Annotated[list[str], typer.Argument(metavar="FILE", help="LAS/LAZ/PLY files ('-' for stdin).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (a list, one object per file).")] = False,
     duplicates: Annotated[bool, typer.Option("--duplicates/--no-duplicates", help="Count exact XYZ duplicates.")] = True,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
 ) -> None:
     """Point count, bounds, CRS, density, classes, returns, attribute ranges of each file (streamed).
 
@@ -254,15 +287,22 @@ def stats(
     fgcloud stats city.laz                    # tables on stdout
     fgcloud stats --json tiles/*.laz | jq '.[].density'
     cat city.laz | fgcloud stats --json -     # stdin
+    fgcloud stats city.laz --bounds 652000,6862000,652500,6862500   # of a crop
     """
     from fgcloud.io import open_cloud
     from fgcloud.io.stats import file_stats
 
+    crop = parse_crop(bounds, polygon)
     results, failed = [], 0
     for name in files:
         try:
             cloud = open_cloud(name)
             try:
+                if crop is not None:
+                    from fgcloud.io.crop import crop_cloud
+
+                    whole, cloud = cloud, crop_cloud(cloud, crop)
+                    whole.close()
                 results.append(file_stats(cloud, duplicates=duplicates))
             finally:
                 cloud.close()
@@ -313,6 +353,8 @@ def filter_cmd(
     report: ReportOpt = None,
     force: Force = False,
     tmp_dir: TmpDir = None,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
     quiet: Quiet = False,
 ) -> None:
     """Remove (or classify/withhold) noise and outliers: the paper's radius + Gaussian filter, exact across tiles.
@@ -330,7 +372,7 @@ def filter_cmd(
     cfg, run, auto, base = filter_config(params)
     rep = execute("filter", [("filter", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
-                  retries=retries,
+                  retries=retries, crop=parse_crop(bounds, polygon),
                   single=lambda clouds, progress, merge: run_filter(clouds, output, cfg, run, radius_auto=auto,
                                                                     base_cfg=base, progress=progress,
                                                                     report_path=report, merge=merge))
@@ -371,6 +413,8 @@ def sample(
     report: ReportOpt = None,
     force: Force = False,
     tmp_dir: TmpDir = None,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
     quiet: Quiet = False,
 ) -> None:
     """Down-sample: inverse-density (the paper's IDS), random, voxel or farthest-point sampling.
@@ -387,7 +431,7 @@ def sample(
     cfg = sample_config(params)
     rep = execute("sample", [("sample", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
-                  retries=retries,
+                  retries=retries, crop=parse_crop(bounds, polygon),
                   single=lambda clouds, progress, merge: run_sample(
                       clouds, output, cfg, jobs=jobs, tile_points=tile_points, force=force, tmp_dir=tmp_dir,
                       progress=progress, report_path=report, merge=merge))
@@ -422,6 +466,8 @@ def ground(
     report: ReportOpt = None,
     force: Force = False,
     tmp_dir: TmpDir = None,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
     quiet: Quiet = False,
 ) -> None:
     """Ground points (SMRF on one DTM raster per cloud) and height above ground, streamed.
@@ -437,7 +483,7 @@ def ground(
     cfg, run = ground_config(params)
     rep = execute("ground", [("ground", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=500_000, quiet=quiet, executor=executor, scheduler=scheduler,
-                  retries=retries,
+                  retries=retries, crop=parse_crop(bounds, polygon),
                   single=lambda clouds, progress, merge: run_ground(clouds, output, cfg, run, progress=progress,
                                                                     report_path=report, merge=merge))
     if rep is None:
@@ -458,7 +504,7 @@ fgcloud run --pipeline pipeline.toml city.laz -o labels.laz
 
 STAGE is filter, sample, ground or segment, with the options of the command of that name (see
 ``fgcloud STAGE --help``), minus the run options, which come before the first stage: -o/--output,
---force, --tmp-dir, --report, --tile-points, -q/--quiet, --pipeline FILE (a TOML list of
+--force, --tmp-dir, --report, --tile-points, -q/--quiet, --bounds, --polygon, --pipeline FILE (a TOML list of
 [[stage]] tables: name = "filter", then the options by their long names, e.g. keep_classes = "7,18").
 """
 
@@ -486,7 +532,7 @@ def run_cmd(ctx: typer.Context) -> None:
     rep = execute("run", stage_args, opts.inputs, opts.output, catalog=opts.catalog, resume=opts.resume,
                   force=opts.force, tmp_dir=opts.tmp_dir, report=opts.report, tile_points=opts.tile_points,
                   quiet=opts.quiet, single=single, executor=opts.executor, scheduler=opts.scheduler,
-                  retries=opts.retries)
+                  retries=opts.retries, crop=parse_crop(opts.bounds, opts.polygon))
     if rep is not None and not opts.quiet:
         say(f"fgcloud run: {' -> '.join(n for n, _ in stage_args)}: {rep.points_in} points in, {rep.points_out} out "
             f"in {rep.timings['total']:.1f} s")
@@ -507,6 +553,8 @@ class _RunOpts:
     executor: str = "local"
     scheduler: str = "local:2"
     retries: int = 2
+    bounds: str | None = None
+    polygon: str | None = None
 
 
 def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
@@ -519,7 +567,8 @@ def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
     inputs, output, flags = [], None, {}
     takes = {"-o": "output", "--output": "output", "--tmp-dir": "tmp_dir", "--report": "report",
              "--tile-points": "tile_points", "--pipeline": "pipeline", "--catalog": "catalog",
-             "--executor": "executor", "--scheduler": "scheduler", "--retries": "retries"}
+             "--executor": "executor", "--scheduler": "scheduler", "--retries": "retries", "--bounds": "bounds",
+             "--polygon": "polygon"}
     i = 0
     while i < len(head):
         a = head[i]
@@ -544,7 +593,8 @@ def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
             flags["quiet"] = True
         elif a.startswith("-") and a != "-":
             raise OptionError(f"{a}: not a run option (-o, --force, --tmp-dir, --report, --tile-points, -q, "
-                              f"--pipeline, --catalog, --resume, --executor, --scheduler, --retries); a stage's "
+                              f"--pipeline, --catalog, --resume, --executor, --scheduler, --retries, --bounds, "
+                              f"--polygon); a stage's "
                               f"options come after its name "
                               f"({', '.join(STAGES)})")
         else:
@@ -570,7 +620,7 @@ def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
                     report=flags.get("report"), tile_points=tile_points, quiet=flags.get("quiet", False),
                     pipeline=flags.get("pipeline"), catalog=flags.get("catalog"), resume=flags.get("resume", False),
                     executor=flags.get("executor", "local"), scheduler=flags.get("scheduler", "local:2"),
-                    retries=retries)
+                    retries=retries, bounds=flags.get("bounds"), polygon=flags.get("polygon"))
     stages, current = [], None
     for a in rest:
         if a in STAGES:
@@ -749,6 +799,10 @@ def segment(
     report: ReportOpt = None,
     force: Force = False,
     tmp_dir: TmpDir = None,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
+    preview: Annotated[Optional[str], typer.Option("--preview", metavar="PNG", help="Also write a top-down PNG of "
+                                                   "the labels (fgcloud preview --by class of the output).")] = None,
     quiet: Quiet = False,
 ) -> None:
     """Semantic segmentation with FG-Net, streamed in tiles; labels written back, every attribute kept.
@@ -758,17 +812,25 @@ def segment(
     fgcloud segment city.laz -o labels.laz --write extra-dim --probabilities
     fgcloud filter city.laz -o - --action classify | fgcloud segment - -o labels.laz --keep-classes 7,18
     fgcloud segment tiles/ -o labelled/ --executor dask --scheduler tcp://host:8786
+    fgcloud segment city.laz -o labels.laz --preview labels.png --bounds 652000,6862000,652500,6862500
     """
     from fgcloud.inference.segment import run_segment
     from fgcloud.runner.stages import segment_config
 
     params = dict(locals())
+    params.pop("preview")
     run = segment_config(params)
+    if preview is not None:
+        _check_preview(preview, output, force)
     rep = execute("segment", [("segment", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
-                  retries=retries,
+                  retries=retries, crop=parse_crop(bounds, polygon),
                   single=lambda clouds, progress, merge: run_segment(clouds, output, run, progress=progress,
                                                                      report_path=report, merge=merge))
+    if preview is not None:
+        drawn = [output] if rep is not None else sorted(str(p) for p in Path(output).iterdir()
+                                                        if p.suffix.lower() in (".las", ".laz", ".ply"))
+        _write_preview(drawn, preview, "class", 2048, force, quiet, "segment")
     if rep is None:
         return
     n = max(rep.points, 1)
@@ -776,6 +838,67 @@ def segment(
         t = rep.timings
         say(f"fgcloud segment: {rep.points} points in {rep.tiles} tiles on {rep.device}: "
             f"{t['total']:.1f} s ({t['total'] / n * 1e5:.3f} s per 1e5 points; network {t['network'] / n * 1e5:.3f})")
+
+
+def _check_preview(preview: str, output: str, force: bool) -> None:
+    from fgcloud.io.writer import check_target
+    from fgcloud.preview import check_png_target
+
+    check_png_target(preview)
+    if preview == "-" or output == "-":
+        raise OptionError("--preview needs -o FILE and a PNG file name (it draws the written output)")
+    check_target(preview, [], force, what="--preview")
+
+
+def _write_preview(files: list[str], target: str, by: str, size: int, force: bool, quiet: bool, command: str,
+                   crop=None, tmp_dir: str | None = None) -> None:
+    from fgcloud.io import open_clouds
+    from fgcloud.io.writer import OutputSet, check_target
+    from fgcloud.preview import render
+
+    with open_clouds(files, tmp_dir, crop=crop) as clouds:
+        check_target(target, clouds, force, what="" if command == "preview" else "--preview")
+        with stage_progress(sum(c.point_count for c in clouds), quiet) as progress:
+            png = render(clouds, by=by, size=size, progress=progress)
+        with OutputSet(force) as outputs:
+            outputs.add_bytes(target, png)
+    if not quiet and target != "-":
+        say(f"fgcloud {command}: preview by {by} into {target}")
+
+
+# -- preview ----------------------------------------------------------------------------------
+class PreviewBy(str, Enum):
+    class_ = "class"
+    height = "height"
+    intensity = "intensity"
+
+
+@app.command()
+@cli_errors
+def preview(
+    inputs: Inputs,
+    output: Annotated[str, typer.Option("-o", "--output", help="The PNG to write ('-' for stdout).")],
+    by: Annotated[PreviewBy, typer.Option("--by", help="Colour by the top point's class (ASPRS colours, legend), "
+                                          "its height, or the pixel's mean intensity.")] = PreviewBy.class_,
+    size: Annotated[int, typer.Option("--size", help="Pixels along the longer side of the raster.")] = 2048,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
+    force: Force = False,
+    tmp_dir: TmpDir = None,
+    quiet: Quiet = False,
+) -> None:
+    """A top-down PNG of a file or a catalog (one mosaic), streamed: memory is the raster, not the points.
+
+    \b
+    fgcloud preview labels.laz -o labels.png                 # classes, with a legend
+    fgcloud preview tiles/ -o mosaic.png --by height --size 4096
+    fgcloud preview city.laz -o - --by intensity --bounds 652000,6862000,652500,6862500 > part.png
+    """
+    from fgcloud.preview import check_png_target
+
+    check_png_target(output)
+    crop = parse_crop(bounds, polygon)
+    _write_preview(expand_inputs(inputs), output, _v(by), size, force, quiet, "preview", crop=crop, tmp_dir=tmp_dir)
 
 
 @app.command()

@@ -257,15 +257,24 @@ def open_cloud(source: str | Path, tmp_dir: str | None = None) -> PointCloud:
 
 
 @contextlib.contextmanager
-def open_clouds(sources: list[str | Path], tmp_dir: str | None = None) -> Iterator[list[PointCloud]]:
-    """Open several inputs at once (all validated before any work starts) and close them after."""
+def open_clouds(sources: list[str | Path], tmp_dir: str | None = None, crop=None) -> Iterator[list[PointCloud]]:
+    """Open several inputs at once (all validated before any work starts) and close them after.
+
+    With ``crop`` (``fgcloud.io.crop.Crop``) the clouds given are the inputs cropped to it
+    (``crop_cloud``: copies of the points inside, named and identified as their inputs)."""
     if sum(str(s) == STDIO for s in sources) > 1:
         raise InputError("-: standard input can be given only once")
     opened: list[PointCloud] = []
+    cropped: list[PointCloud] = []
     try:
         for s in sources:
             opened.append(open_cloud(s, tmp_dir))
-        yield opened
+        if crop is not None:
+            from fgcloud.io.crop import crop_cloud
+
+            for cloud in opened:
+                cropped.append(crop_cloud(cloud, crop, tmp_dir))
+        yield cropped if crop is not None else opened
     finally:
-        for cloud in opened:
+        for cloud in cropped + opened:
             cloud.close()

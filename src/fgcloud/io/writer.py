@@ -279,9 +279,13 @@ class OutputSet:
 
     def add_text(self, target: str | Path, text: str) -> None:
         """A text output (a JSON report) committed with the point outputs."""
+        self.add_bytes(target, text.encode())
+
+    def add_bytes(self, target: str | Path, data: bytes) -> None:
+        """A whole output given as bytes (a report, a PNG preview), committed with the others."""
         tmp, dest = self._temp(str(target))
         self._pending.append(_Pending(str(target), tmp, dest, None))
-        dest.write(text.encode())
+        dest.write(data)
 
     def __enter__(self) -> OutputSet:
         return self

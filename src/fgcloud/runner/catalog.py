@@ -238,16 +238,19 @@ class Manifest:
 
 #: options that cannot change a file's output (how, where and how verbosely a run goes)
 NEUTRAL_OPTIONS = frozenset({"inputs", "output", "force", "tmp_dir", "report", "quiet", "catalog", "resume", "jobs",
-                             "workers", "prefetch", "threads", "executor", "scheduler", "retries"})
+                             "workers", "prefetch", "threads", "executor", "scheduler", "retries", "bounds",
+                             "polygon"})
 
 
-def options_key(stage_args) -> str:
-    """What decides a catalog file's output: the stages and their options (for ``--resume``)."""
+def options_key(stage_args, crop=None) -> str:
+    """What decides a catalog file's output: the stages and their options, and the crop's region (its
+    bounds and polygon, not the polygon file's name) (for ``--resume``)."""
     from fgcloud import __version__
 
     plain = [(name, {k: getattr(v, "value", v) for k, v in params.items() if k not in NEUTRAL_OPTIONS
                      and not callable(v) and not k.startswith("_")}) for name, params in stage_args]
-    blob = json.dumps([__version__, plain], sort_keys=True, default=str)
+    blob = json.dumps([__version__, plain] + ([crop.key()] if crop is not None else []), sort_keys=True,
+                      default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -283,6 +286,8 @@ class FileJob:
     force: bool
     tmp_dir: str | None
     chunk_points: int = 500_000
+    #: ``--bounds``/``--polygon``: the file (and its neighbours' strips) cropped first
+    crop: object | None = None
 
 
 #: one model per worker process, whatever the number of files it runs (keyed by the segment options)
@@ -303,11 +308,23 @@ def _stages_for(stage_args: list) -> list:
     return stages
 
 
-def strip_job(path: str, entry: Entry, width: float, origin: tuple, folder: str, index: int) -> str:
-    """One file's border strip (``write_strip``), in any process."""
+def _open(path: str, crop, tmp_dir: str | None) -> PointCloud:
+    from fgcloud.io.crop import crop_cloud
     from fgcloud.io.reader import open_cloud
 
     cloud = open_cloud(path)
+    if crop is None:
+        return cloud
+    try:
+        return crop_cloud(cloud, crop, tmp_dir)
+    finally:
+        cloud.close()
+
+
+def strip_job(path: str, entry: Entry, width: float, origin: tuple, folder: str, index: int, crop=None,
+              tmp_dir: str | None = None) -> str:
+    """One file's border strip (``write_strip``), in any process; of the cropped file with ``crop``."""
+    cloud = _open(path, crop, tmp_dir)
     try:
         return str(write_strip(cloud, entry, width, np.asarray(origin), Path(folder) / f"strip_{index:05d}.bin"))
     finally:
@@ -317,11 +334,10 @@ def strip_job(path: str, entry: Entry, width: float, origin: tuple, folder: str,
 def file_job(job: FileJob, progress: Progress | None = None) -> dict:
     """Run one file of a catalog (in this process or a worker's): open it, take its neighbours' strips
     as context, run the stages, commit its output. Returns what the manifest and report need."""
-    from fgcloud.io.reader import open_cloud
     from fgcloud.runner.pipeline import PipelineOptions, run_pipeline
 
     t = time.perf_counter()
-    cloud = open_cloud(job.input)
+    cloud = _open(job.input, job.crop, job.tmp_dir)
     try:
         stages = _stages_for(job.stage_args)
         origin = np.asarray(job.origin)
@@ -342,7 +358,7 @@ def file_job(job: FileJob, progress: Progress | None = None) -> dict:
 
 
 def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options, *, key: str, resume: bool = False,
-                progress: Progress | None = None, executor=None) -> CatalogReport:
+                progress: Progress | None = None, executor=None, crop=None) -> CatalogReport:
     """Each of ``clouds`` through the stages of ``stage_args`` (fresh per file), into ``folder``, with its
     neighbours as context (see the module docstring). ``executor`` runs the strip and file jobs (default:
     in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster)."""
@@ -373,7 +389,8 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
         near = neighbour_lists(entries, width)
         needed = sorted({j for i in todo for j in near[i]})
         t = time.perf_counter()
-        strips = executor.strips([(str(clouds[j].path), entries[j], width, origin, str(work), j) for j in needed])
+        strips = executor.strips([(str(clouds[j].path), entries[j], width, origin, str(work), j, crop,
+                                   options.tmp_dir) for j in needed])
         report.strips.update({"files": len(strips), "seconds": time.perf_counter() - t,
                               "points": sum(os.path.getsize(p) // BLOCK_DTYPE.itemsize for p in strips.values())})
         jobs = []
@@ -381,7 +398,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
             neighbours = tuple((j, entries[j], str(strips[j])) for j in near[i])
             jobs.append(FileJob(i, str(clouds[i].path), targets[i], stage_args, width, origin, entries[i],
                                 neighbours, options.tile_points, options.force or resume, options.tmp_dir,
-                                options.chunk_points))
+                                options.chunk_points, crop))
         by_index = {i: c for i, c in enumerate(clouds)}
         try:
             for result in executor.files(jobs, progress):

@@ -31,7 +31,7 @@ class LocalExecutor:
     def strips(self, jobs: list[tuple]) -> dict[int, Path]:
         from fgcloud.runner.catalog import strip_job
 
-        return {job[-1]: Path(strip_job(*job)) for job in jobs}
+        return {job[5]: Path(strip_job(*job)) for job in jobs}  # job[5]: the file's index
 
     def files(self, jobs: list, progress=None) -> Iterator[dict]:
         from fgcloud.runner.catalog import file_job
@@ -75,8 +75,8 @@ class DaskExecutor:
     def strips(self, jobs: list[tuple]) -> dict[int, Path]:
         from fgcloud.runner.catalog import strip_job
 
-        futures = {job[-1]: self.client.submit(strip_job, *job, retries=self.retries, pure=False,
-                                               key=f"strip-{job[-1]}-{time.time_ns()}") for job in jobs}
+        futures = {job[5]: self.client.submit(strip_job, *job, retries=self.retries, pure=False,  # job[5]: the index
+                                              key=f"strip-{job[5]}-{time.time_ns()}") for job in jobs}
         return {i: Path(f.result()) for i, f in futures.items()}
 
     def files(self, jobs: list, progress=None) -> Iterator[dict]:

@@ -107,4 +107,4 @@ def make_stage(name: str, p: dict):
 STAGES = ("filter", "sample", "ground", "segment")
 #: options of a standalone command that belong to the whole run in ``fgcloud run``
 RUN_OPTIONS = ("inputs", "output", "force", "tmp_dir", "report", "quiet", "tile_points", "catalog", "resume",
-               "executor", "scheduler", "retries")
+               "executor", "scheduler", "retries", "bounds", "polygon")
