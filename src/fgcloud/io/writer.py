@@ -54,6 +54,8 @@ def format_for(target: str | Path, default: str) -> str:
     """Output format from the target's extension (``.las``/``.laz``/``.ply``), else ``default``."""
     if str(target) == STDIO:
         return "laz" if default == "laz" else "las"  # streams carry LAS/LAZ only
+    if str(target).lower().endswith(".copc.laz"):
+        return "copc"
     suffix = Path(str(target)).suffix.lower().lstrip(".")
     return suffix if suffix in FORMATS else default
 
@@ -131,9 +133,13 @@ def output_header(cloud: PointCloud, added: Sequence[AddedDimension] = (), hint:
 
 
 def open_sink(dest: BinaryIO, out: OutputHeader, fmt: str) -> PointSink:
-    """A writer for ``fmt`` (las/laz/ply) on the open, seekable binary file ``dest``."""
+    """A writer for ``fmt`` (las/laz/ply/copc) on the open, seekable binary file ``dest``."""
     if fmt == "ply":
         return PlyWriter(dest, out.header)
+    if fmt == "copc":
+        from fgcloud.io.copc import CopcSink
+
+        return CopcSink(dest, out.header, list(out.layout.evlrs))
     return LasSink(dest, out.layout, out.point_format, out.added, compress=fmt == "laz")
 
 
@@ -302,6 +308,9 @@ class OutputSet:
                 self._commit()
         finally:
             for item in self._pending:
+                discard = getattr(item.sink, "discard", None)
+                if discard is not None:  # a sink's own work files (COPC's spool), on success or failure
+                    discard()
                 item.file.close()
                 item.tmp.unlink(missing_ok=True)
 
