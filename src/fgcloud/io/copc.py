@@ -31,8 +31,8 @@ from pathlib import Path
 from typing import BinaryIO
 
 import laspy
-from laspy.vlrs.vlrlist import VLRList
 import numpy as np
+from laspy.vlrs.vlrlist import VLRList
 
 from fgcloud.errors import OutputError
 
