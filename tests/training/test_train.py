@@ -144,3 +144,38 @@ def test_evaluate_cli_json(tmp_path):
     assert {"oa", "miou", "per_class", "confusion"} <= set(doc)
     assert sum(map(sum, doc["confusion"])) == doc["points"] > 50_000
     assert (tmp_path / "cm.png").stat().st_size > 1000
+
+
+def test_file_weights_draw_a_file_that_much_more_often(tmp_path):
+    """``{path = ..., weight = 4}``: that file's crops come 4x as often, also with class-first centres."""
+    from fgcloud.training.trainer import CropSampler
+
+    second = tmp_path / "copy.laz"
+    second.write_bytes(SAMPLE.read_bytes())
+    cfg_path = tmp_path / "w.toml"
+    cfg_path.write_text(f"""
+[data]
+train = [{{ path = "{SAMPLE}", weight = 4 }}, "{second}"]
+val = ["{SAMPLE}"]
+allow_overlap = true
+[train]
+centres = "class"
+""")
+    cfg = load_config(cfg_path)
+    assert cfg.weights == {str(SAMPLE): 4.0}
+    cloud = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP)
+    clouds = [cloud, cloud]  # the same real file twice: any difference in draws is the weight
+    factors = [cfg.weights.get(p, 1.0) for p in cfg.train]
+    rng = np.random.default_rng(0)
+    for centres in ("class", "point"):
+        sampler = CropSampler(clouds, cfg.__class__(**{**cfg.to_dict(), "centres": centres}), 5, factors)
+        first = sum(sampler.draw(rng)[0] == 0 for _ in range(4000)) / 4000
+        assert 0.77 < first < 0.83, (centres, first)  # 4 / (4 + 1) = 0.8
+    bad = tmp_path / "bad.toml"
+    for w in ("0", "-1", "true", '"4"'):
+        bad.write_text(f'[data]\ntrain = [{{ path = "{SAMPLE}", weight = {w} }}]\n')
+        with pytest.raises(OptionError, match="weight must be"):
+            load_config(bad)
+    bad.write_text(f'[data]\ntrain = ["{SAMPLE}"]\nval = [{{ path = "{SAMPLE}", weight = 2 }}]\nallow_overlap = true\n')
+    with pytest.raises(OptionError, match="weight must be"):
+        load_config(bad)

@@ -58,6 +58,9 @@ class TrainConfig:
     #: (0: off); the averaged model is validated like an epoch
     swa_epochs: int = 0
     file_sampling: str = "uniform"  # or "size": pick training files in proportion to their points
+    #: per training file (path -> factor, from ``{path = ..., weight = 4}``): how much more often its crops
+    #: are drawn, in either file sampling and with ``centres = "class"`` (default 1)
+    weights: dict = field(default_factory=dict)
     #: crop centres: "point" (a random labelled point of the chosen file) or "class" (a class first,
     #: by ``centres_power``, then one of its points: rare classes such as bridges and water are seen
     #: far more often than their share of points)
@@ -96,6 +99,7 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     base = path.parent
 
     sources: dict[str, str] = {}
+    weights: dict[str, float] = {}
 
     def paths(key):
         """Entries are paths, or tables {path = ..., source = "ahn"} (the file's own class codes)."""
@@ -107,6 +111,12 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
             full = str((base / p).resolve()) if not Path(p).is_absolute() else p
             if isinstance(entry, dict) and "source" in entry:
                 sources[full] = str(entry["source"])
+            if isinstance(entry, dict) and "weight" in entry:
+                w = entry["weight"]
+                if key != "train" or not isinstance(w, (int, float)) or isinstance(w, bool) or not 0 < w <= 1000:
+                    raise OptionError(f"{path}: [data] {key}: {p}: weight must be a number in (0, 1000] on a train "
+                                      f"file (got {w!r})")
+                weights[full] = float(w)
             out.append(full)
         return tuple(out)
 
@@ -117,7 +127,8 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     classes = raw.get("classes")
     try:
         train_paths, val_paths = paths("train"), paths("val")
-        cfg = TrainConfig(train=train_paths, val=val_paths, sources=sources, model=model.get("name", "fgnet-v0"),
+        cfg = TrainConfig(train=train_paths, val=val_paths, sources=sources, weights=weights,
+                          model=model.get("name", "fgnet-v0"),
                           model_overrides={k: (tuple(v) if isinstance(v, list) else v)
                                            for k, v in model.items() if k != "name"},
                           class_map=classes or DEFAULT_CLASS_MAP.to_dict(), **kw)
@@ -241,10 +252,13 @@ class CropSampler:
     with ``centres = "class"`` a class first (uniform over the classes present in training), then
     a file holding it (by its count there) and one of its points."""
 
-    def __init__(self, clouds: list[LabelledCloud], cfg: TrainConfig, n_classes: int) -> None:
+    def __init__(self, clouds: list[LabelledCloud], cfg: TrainConfig, n_classes: int,
+                 factors: list[float] | None = None) -> None:
         self.clouds = clouds
         self.cfg = cfg
+        self.factors = np.asarray(factors if factors is not None else [1.0] * len(clouds), np.float64)
         weights = np.array([len(c.block) if cfg.file_sampling == "size" else 1.0 for c in clouds], np.float64)
+        weights = weights * self.factors
         self.file_weights = weights / weights.sum()
         self.by_class = [[np.flatnonzero(c.labels == k) for c in clouds] for k in range(n_classes)]
         self.present = [k for k in range(n_classes) if any(len(ix) for ix in self.by_class[k])]
@@ -256,7 +270,7 @@ class CropSampler:
         """(file index, centre point index or None for a random labelled point)."""
         if self.cfg.centres == "class" and self.present:
             k = self.present[int(rng.choice(len(self.present), p=self.class_p))]
-            counts = np.array([len(ix) for ix in self.by_class[k]], np.float64)
+            counts = np.array([len(ix) for ix in self.by_class[k]], np.float64) * self.factors
             f = int(rng.choice(len(self.clouds), p=counts / counts.sum()))
             ix = self.by_class[k][f]
             return f, int(ix[int(rng.integers(len(ix)))])
@@ -436,7 +450,7 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
                             feature_set=model.cfg.feature_set, ground=cfg.ground) for p in cfg.train]
     log(f"loaded {len(clouds)} training files ({sum(len(c.block) for c in clouds):,} points) in "
         f"{time.perf_counter() - t_load:.0f} s")
-    sampler = CropSampler(clouds, cfg, len(class_map.names))
+    sampler = CropSampler(clouds, cfg, len(class_map.names), [cfg.weights.get(p, 1.0) for p in cfg.train])
     # the classes each source labels at all (the scene loss must not learn "absent" from silence)
     source_known = {c.source: np.isin(np.arange(len(class_map.names)),
                                       list(class_map.for_source(c.source).codes.values())) for c in clouds}
