@@ -165,7 +165,7 @@ def test_progress_in_a_log_file_is_lines_with_an_eta(capsys):
 def test_an_output_suffix_that_names_no_format_is_refused(tmp_path):
     out = tmp_path / "labels.txt"
     res = runner.invoke(app, ["sample", str(FIXTURES / "warsaw_small.las"), "-o", str(out), "--ratio", "0.5"])
-    assert res.exit_code == 2 and "labels.txt" in res.stderr and "give it .las, .laz or .ply" in res.stderr
+    assert res.exit_code == 2 and "labels.txt" in res.stderr and "give it .las, .laz, .copc.laz or .ply" in res.stderr
     assert not out.exists() and len(res.stderr.splitlines()) == 1
 
 

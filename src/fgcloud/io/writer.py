@@ -66,8 +66,8 @@ def check_suffix(target: str | Path) -> None:
         return
     suffix = Path(str(target)).suffix.lower().lstrip(".")
     if suffix not in FORMATS:
-        raise OutputError(f"{target}: the output's suffix says no point format: give it .las, .laz or .ply "
-                          "(or -o - for stdout)")
+        raise OutputError(f"{target}: the output's suffix says no point format: give it .las, .laz, .copc.laz or "
+                          ".ply (or -o - for stdout)")
 
 
 @dataclass(frozen=True)
