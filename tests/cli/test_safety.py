@@ -200,6 +200,29 @@ def test_signal_stops_cleanly(tmp_path, big_laz, sig, code, delay):
     assert list(out.iterdir()) == [] and leftovers(work) == []
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_catalog_stops_on_a_signal_after_its_first_file(tmp_path, sig):
+    """Each file's commit used to switch signals off for good: Ctrl-C after the first file was ignored
+    and the catalog ran to the end. Now it stops after the file being committed, which is whole and in
+    the manifest (so --resume goes on from it)."""
+    import json
+
+    tiles = shared("bench/bcts")
+    out = tmp_path / "out"
+    proc = _start(["filter", "-q", tiles, "-o", out], tmp_path)
+    assert _wait_for(lambda: (out.exists() and any(p.suffix == ".laz" for p in out.iterdir())) or proc.poll() is not None)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    written = sorted(p.name for p in out.glob("*.laz"))
+    if proc.returncode == 0 and len(written) == len(list(tiles.glob("*.laz"))):
+        pytest.skip("the catalog finished before the signal arrived")
+    assert proc.returncode == 128 + sig, err
+    assert len(lines(err)) == 1 and f"{len(written)} files were written" in err, err
+    manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
+    assert sorted(Path(k).name for k in manifest["files"]) == written
+    assert leftovers(out) == [".fgcloud-manifest.json"]  # no partial output beside the whole files
+
+
 def test_after_sigkill_the_next_run_reclaims_what_was_left(tmp_path, big_laz):
     out = tmp_path / "out"
     out.mkdir()

@@ -1018,7 +1018,12 @@ def main() -> None:
     except (KeyboardInterrupt, typer.Abort, Interrupted) as exc:
         signum = exc.signum if isinstance(exc, Interrupted) else 2
         name = "Ctrl-C" if signum == 2 else f"signal {exc}"
-        say(f"fgcloud: interrupted ({name}); no output was written")
+        from fgcloud.runner import signals
+
+        done = signals.files_committed
+        say(f"fgcloud: interrupted ({name}); " + (f"{done} files were written before it, each whole and in the output "
+                                                  "folder's manifest (--resume goes on from there)" if done else
+                                                  "no output was written"))
         _done()
         sys.exit(128 + signum)
     except (BrokenPipeError, StdoutClosed):

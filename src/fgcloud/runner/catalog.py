@@ -364,6 +364,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
     in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster)."""
     from fgcloud.io.writer import check_target
     from fgcloud.runner.executor import LocalExecutor
+    from fgcloud.runner.signals import committed, more_work
     from fgcloud.runner.workdir import WorkFolder
 
     executor = executor or LocalExecutor()
@@ -401,11 +402,13 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                                 options.chunk_points, crop))
         by_index = {i: c for i, c in enumerate(clouds)}
         try:
-            for result in executor.files(jobs, progress):
-                cloud = by_index[result["index"]]
-                manifest.record(cloud, result["output"], result.pop("size"), result.pop("sha256"))
-                cloud.warnings.extend(w for w in result.pop("warnings") if w not in cloud.warnings)
-                report.files.append(result)
+            with more_work():  # a file's commit defers a stop signal; it stops the catalog once recorded
+                for result in executor.files(jobs, progress):
+                    cloud = by_index[result["index"]]
+                    manifest.record(cloud, result["output"], result.pop("size"), result.pop("sha256"))
+                    cloud.warnings.extend(w for w in result.pop("warnings") if w not in cloud.warnings)
+                    report.files.append(result)
+                    committed()
         finally:  # every committed output is in the manifest, also when the run stops on an error or signal
             if manifest.files:
                 manifest.flush()

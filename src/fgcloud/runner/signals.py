@@ -18,8 +18,14 @@ received: int | None = None
 #: how deep the main thread is in native sections, and a signal that arrived in one
 _depth = 0
 _pending: int | None = None
-#: set once the outputs are being committed: too late to stop, a signal is then ignored
+#: set while outputs are being committed: too late to stop them, a signal then waits (``committing``)
 _finishing = False
+#: a signal that arrived while committing; raised after the commit when more work follows (a catalog)
+_deferred: int | None = None
+#: depth of ``more_work`` blocks: a catalog's files each commit, and the catalog goes on after each
+_more_work = 0
+#: outputs committed inside ``more_work`` (what an interrupted catalog did write)
+files_committed = 0
 
 
 class Interrupted(BaseException):
@@ -35,8 +41,9 @@ class Interrupted(BaseException):
 
 
 def _handler(signum, frame) -> None:
-    global received, _pending
+    global received, _pending, _deferred
     if _finishing:
+        _deferred = signum
         return
     received = signum
     if _depth:
@@ -70,11 +77,37 @@ def native_section():
 
 
 def finishing() -> None:
-    """From now on stop signals are ignored: the outputs are being committed (renamed into place),
-    and stopping half-way would leave some committed and not others, or report "no output" for
-    outputs that exist."""
+    """From now on stop signals wait: the outputs are being committed (renamed into place), and stopping
+    half-way would leave some committed and not others, or report "no output" for outputs that exist.
+    Ends with ``committed()``."""
     global _finishing
     _finishing = True
+
+
+def committed() -> None:
+    """The commit is over. Inside ``more_work`` (a catalog, whose next file would start) a signal that
+    came during the commit now stops the run; otherwise the run is done and it stays ignored."""
+    global _finishing, _deferred, received, files_committed
+    if not _more_work:
+        return
+    files_committed += 1
+    _finishing = False
+    if _deferred is not None:
+        signum, _deferred = _deferred, None
+        received = signum
+        _raise(signum)
+
+
+@contextlib.contextmanager
+def more_work():
+    """A block in which each commit is followed by more work (a catalog's files): signals stop it
+    between commits, never inside one."""
+    global _more_work, _finishing
+    _more_work += 1
+    try:
+        yield
+    finally:
+        _more_work -= 1
 
 
 def native(fn):
