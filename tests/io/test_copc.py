@@ -142,6 +142,11 @@ def test_las_12_point_format_1_becomes_6_with_the_same_values(tmp_path):
         a = np.sort(np.asarray(ref[dim]).astype(np.float64))
         b = np.sort(np.asarray(got[dim]).astype(np.float64))
         assert np.array_equal(a, b), dim
+    # the legacy scan angle rank (degrees) is the 1.4 scan angle (0.006 degree units), not zeroed
+    rank = np.sort(np.asarray(ref.scan_angle_rank).astype(np.float64))
+    angle = np.sort(np.asarray(got.scan_angle) * 0.006)  # whole degrees to the nearest 0.006 degree
+    assert rank.min() < 0 and np.abs(angle - rank).max() <= 0.003
+    assert got.header.global_encoding.gps_time_type == ref.header.global_encoding.gps_time_type
 
 
 def test_extra_dimensions_are_kept_by_name_and_value(tmp_path):
@@ -176,3 +181,49 @@ def test_waveform_formats_are_refused(fmt):
 
     with pytest.raises(OutputError, match="waveform"):
         copc_writer.copc_point_format(laspy.PointFormat(fmt))
+
+
+def test_extra_bytes_vlrs_gps_time_type_and_planes_as_stored(tmp_path):
+    """Two extra-bytes VLRs (IGN): their bytes as stored (names, no-data, min/max), the adjusted-standard
+    GPS time bit, and points on octree split planes inside their node for copc-lib."""
+    from fgcloud.io.layout import read_layout
+
+    src = shared("als/ign/las_with_several_extra_byte_bloc.laz")
+    outs = {}
+    for name in ("x.laz", "x.copc.laz"):
+        r = fgcloud("sample", src, "-o", tmp_path / name, "--method", "random", "--ratio", "1", "-q", tmp=tmp_path)
+        assert r.returncode == 0, r.stderr
+        path = tmp_path / name
+        outs[name] = read_layout(path, path.stat().st_size, name)
+    eb = {k: [v.data for v in lay.vlrs if v.is_extra_bytes] for k, lay in outs.items()}
+    assert len(eb["x.laz"]) == 2 and eb["x.copc.laz"] == eb["x.laz"]
+    a, b = laspy.read(tmp_path / "x.laz"), laspy.read(tmp_path / "x.copc.laz")
+    assert b.header.global_encoding.gps_time_type == a.header.global_encoding.gps_time_type == 1
+    assert record_digests(a.points.array) == record_digests(b.points.array)
+    copclib_says_valid(tmp_path / "x.copc.laz")
+
+
+def test_a_cropped_copc_of_a_copc_is_valid(tmp_path):
+    out = tmp_path / "c.copc.laz"
+    r = fgcloud("sample", shared("io/lone-star.copc.laz"), "-o", out, "--method", "random", "--ratio", "1",
+                "--bounds", "515370,4918345,515395,4918375", "-q", tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    check_octree(out)
+    copclib_says_valid(out)
+
+
+def test_the_waveform_refusal_names_the_output(tmp_path):
+    from fgcloud.errors import OutputError
+    from fgcloud.io.writer import OutputSet, output_header
+    from fgcloud.io.reader import open_cloud
+
+    cloud = open_cloud(SAMPLE)
+    try:
+        out = output_header(cloud)
+        object.__setattr__(out, "header", laspy.LasHeader(version="1.4", point_format=4))
+        with pytest.raises(OutputError, match=r"w\.copc\.laz: point format 4 has waveform packets"):
+            with OutputSet() as outputs:
+                outputs.open(tmp_path / "w.copc.laz", out, "copc")
+    finally:
+        cloud.close()
+    assert list(tmp_path.iterdir()) == []

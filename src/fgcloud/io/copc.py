@@ -88,16 +88,21 @@ class CopcSink:
     """A ``PointSink`` writing COPC: records are spooled to disk as they come, the octree is built and
     the file written on ``close``."""
 
-    def __init__(self, dest: BinaryIO, header: laspy.LasHeader, evlrs: list, tmp_dir: str | None = None) -> None:
+    def __init__(self, dest: BinaryIO, out, tmp_dir: str | None = None) -> None:
+        """``out``: the output's ``OutputHeader`` (the input's raw layout, laspy header, added dimensions)."""
+        from fgcloud.io.laswriter import extra_bytes_vlrs
         from fgcloud.runner.workdir import WorkFolder
 
+        header = out.header
+        self._format = copc_point_format(header.point_format)  # refuses waveform formats before any work
+        # the input's VLRs as stored (extra-bytes structs byte for byte, the added ones appended)
+        self._vlrs = [v for v in extra_bytes_vlrs(out.layout, out.added) if not v.is_laszip]
+        self._crs_vlrs = _wkt_vlrs(self._vlrs, header)
         self._folder = WorkFolder(tmp_dir)
         work = self._folder.__enter__()
         self._dest = dest
-        self._in_format = header.point_format
-        self._format = copc_point_format(header.point_format)
         self._header = header
-        self._evlrs = evlrs
+        self._evlrs = list(out.layout.evlrs)
         self._work = work
         self._spool_path = work / "copc_spool.bin"
         self._spool = open(self._spool_path, "wb")
@@ -117,7 +122,9 @@ class CopcSink:
         self._lo = np.minimum(self._lo, xyz.min(axis=0))
         self._hi = np.maximum(self._hi, xyz.max(axis=0))
         gps = records["gps_time"]
-        self._gps = [min(self._gps[0], float(gps.min())), max(self._gps[1], float(gps.max()))]
+        gps = gps[np.isfinite(gps)]
+        if len(gps):
+            self._gps = [min(self._gps[0], float(gps.min())), max(self._gps[1], float(gps.max()))]
         rn = np.asarray(laspy.ScaleAwarePointRecord(records, self._format, self._header.scales,
                                                     self._header.offsets).return_number)
         self._returns += np.bincount(np.clip(rn, 0, 15), minlength=16)[1:16]
@@ -128,6 +135,10 @@ class CopcSink:
         out = laspy.ScaleAwarePointRecord.zeros(len(points), point_format=self._format, scales=self._header.scales,
                                                 offsets=self._header.offsets)
         out.copy_fields_from(points)
+        # the legacy scan angle rank (whole degrees) is the 1.4 scan angle in its 0.006 degree unit;
+        # copy_fields_from matches fields by name and leaves it 0
+        rank = np.asarray(points["scan_angle_rank"]).astype(np.float64)
+        out.array["scan_angle"] = np.round(rank / 0.006).astype(np.int16)
         return out.array
 
     def discard(self) -> None:
@@ -142,9 +153,11 @@ class CopcSink:
         header = self._copc_header()
         dtype = self._format.dtype()
         if self._count:
-            span = self._hi - self._lo
-            size = float(max(span.max(), 1e-3)) * (1 + 1e-9)
-            lo = self._lo.copy()  # the cube's corner at the points' minimum, as untwine/PDAL and copc-lib have it
+            # the cube: corner at the points' minimum, side their box's longest side, exactly (copc-lib
+            # computes node boxes as min + span * key / 2^depth from the header: the same doubles)
+            span = float((self._hi - self._lo).max())
+            size = span if span > 0 else 1.0
+            lo = self._lo.copy()
         else:
             size, lo = 1.0, np.zeros(3)
         info_at = self._write_head(header, lo, size)
@@ -171,18 +184,11 @@ class CopcSink:
         header.system_identifier = src.system_identifier
         header.generating_software = "fgcloud"
         header.creation_date = src.creation_date
-        keep = [v for v in src.vlrs if not (v.user_id == "copc" or v.user_id == "laszip encoded"
-                                            or isinstance(v, laspy.vlrs.known.ExtraBytesVlr)
-                                            or (v.user_id == "LASF_Projection" and v.record_id in
-                                                (34735, 34736, 34737)))]
-        crs = src.parse_crs() if hasattr(src, "parse_crs") else None
-        has_wkt = any(v.user_id == "LASF_Projection" and v.record_id == 2112 for v in keep)
-        if crs is not None and not has_wkt:
-            keep.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs.to_wkt()))
-            has_wkt = True
+        header.global_encoding.gps_time_type = src.global_encoding.gps_time_type  # week or adjusted standard time
         header.global_encoding.wkt = True  # COPC requires WKT (bit 4), whether or not a CRS is known
-        header.vlrs = VLRList(keep)
-        header._sync_extra_bytes_vlr()
+        # ``_vlrs``, not the ``vlrs`` setter: the setter appends laspy's own extra-bytes VLR (rebuilt from the
+        # point format: names of a second VLR, min/max and no-data lost) beside the stored ones
+        header._vlrs = VLRList([_as_laspy(v) for v in self._crs_vlrs])
         header.are_points_compressed = True
         return header
 
@@ -192,7 +198,7 @@ class CopcSink:
         self._lazvlr = lazrs.LazVlr.new_for_compression(self._format.id, self._format.num_extra_bytes, True)
         info = laspy.VLR("copc", 1, "COPC info VLR", b"\0" * 160)
         laszip = laspy.VLR("laszip encoded", 22204, "lazrs", self._lazvlr.record_data())
-        header.vlrs = VLRList([info, laszip] + list(header.vlrs))
+        header._vlrs = VLRList([info, laszip] + list(header.vlrs))  # (not the setter: see _copc_header)
         header.point_count = self._count
         header.mins = self._lo if self._count else np.zeros(3)
         header.maxs = self._hi if self._count else np.zeros(3)
@@ -226,6 +232,37 @@ class CopcSink:
         dest.seek(0, os.SEEK_END)
 
 
+def _as_laspy(v) -> laspy.VLR:
+    """A stored VLR (``layout.RawVlr``) as laspy writes it: user id, record id, description, payload."""
+    description = v.head[22:54].split(b"\0")[0].decode("latin-1")
+    return laspy.VLR(v.user_id, v.record_id, description, v.data)
+
+
+_GEOTIFF = (34735, 34736, 34737)
+
+
+def _wkt_vlrs(vlrs: list, header: laspy.LasHeader) -> list:
+    """``vlrs`` with the CRS as WKT (COPC allows no GeoTIFF keys): a WKT VLR is kept as stored; GeoTIFF keys
+    alone are converted through pyproj, or refused if they cannot be."""
+    from fgcloud.errors import OutputError
+
+    geokeys = [v for v in vlrs if v.user_id == "LASF_Projection" and v.record_id in _GEOTIFF]
+    others = [v for v in vlrs if v not in geokeys]
+    if any(v.user_id == "LASF_Projection" and v.record_id == 2112 for v in others) or not geokeys:
+        return others
+    try:
+        crs = header.parse_crs()
+    except Exception as exc:  # pyproj's CRSError and laspy's own: the keys cannot be read
+        raise OutputError(f"its GeoTIFF CRS keys cannot be turned into WKT, which COPC needs ({type(exc).__name__}); "
+                          "write .laz instead") from None
+    if crs is None:
+        return others
+    from fgcloud.io.layout import RawVlr
+
+    wkt = crs.to_wkt().encode() + b"\0"
+    return others + [RawVlr.new("LASF_Projection", 2112, "OGC WKT from the GeoTIFF keys", wkt)]
+
+
 # -- the octree -------------------------------------------------------------------------------------
 def _write_node(build: _Build, key: tuple, records: np.ndarray) -> None:
     if not len(records):
@@ -247,6 +284,16 @@ def _cells(build: _Build, key: tuple, xyz: np.ndarray, grid: int) -> np.ndarray:
     return (ijk[:, 0] * grid + ijk[:, 1]) * grid + ijk[:, 2]
 
 
+def _child(build: _Build, key: tuple, xyz: np.ndarray) -> np.ndarray:
+    """Each point's child of node ``key``, (ix * 2 + iy) * 2 + iz as ``_child_keys``: a point on a split
+    plane goes up, the plane computed as copc-lib computes node boxes (min + side * k / 2^depth)."""
+    d, x, y, z = key
+    half = build.size / (1 << (d + 1))
+    mid = build.lo + half * np.array([2 * x + 1, 2 * y + 1, 2 * z + 1], dtype=np.float64)
+    up = xyz >= mid
+    return (up[:, 0].astype(np.int64) * 2 + up[:, 1]) * 2 + up[:, 2]
+
+
 def _child_keys(key: tuple) -> list[tuple]:
     d, x, y, z = key
     return [(d + 1, 2 * x + (c >> 2 & 1), 2 * y + (c >> 1 & 1), 2 * z + (c & 1)) for c in range(8)]
@@ -263,7 +310,7 @@ def _node_in_memory(build: _Build, key: tuple, records: np.ndarray) -> None:
     mine[first] = True
     _write_node(build, key, records[np.sort(first)])
     rest, rest_xyz = records[~mine], xyz[~mine]
-    child = _cells(build, key, rest_xyz, 2)  # (ix * 2 + iy) * 2 + iz, as _child_keys
+    child = _child(build, key, rest_xyz)
     order = np.argsort(child, kind="stable")
     bounds = np.searchsorted(child[order], np.arange(9))
     for c, ck in enumerate(_child_keys(key)):
@@ -299,7 +346,7 @@ def _node_from_file(build: _Build, key: tuple, path: Path, count: int) -> None:
                 pick[first[new]] = True
                 mine.append(records[pick])
                 rest = ~pick
-                child = _cells(build, key, xyz[rest], 2)
+                child = _child(build, key, xyz[rest])
                 rest_records = records[rest]
                 for c in range(8):
                     part = rest_records[child == c]

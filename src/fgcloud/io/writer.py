@@ -139,7 +139,7 @@ def open_sink(dest: BinaryIO, out: OutputHeader, fmt: str) -> PointSink:
     if fmt == "copc":
         from fgcloud.io.copc import CopcSink
 
-        return CopcSink(dest, out.header, list(out.layout.evlrs))
+        return CopcSink(dest, out)
     return LasSink(dest, out.layout, out.point_format, out.added, compress=fmt == "laz")
 
 
@@ -280,7 +280,10 @@ class OutputSet:
         tmp, dest = self._temp(str(target))
         item = _Pending(str(target), tmp, dest, None)
         self._pending.append(item)
-        item.sink = open_sink(dest, out, fmt)
+        try:
+            item.sink = open_sink(dest, out, fmt)
+        except OutputError as exc:  # a format that cannot hold these points (COPC and waveforms): name the file
+            raise OutputError(f"{target}: {exc}") from None
         return item.sink
 
     def add_text(self, target: str | Path, text: str) -> None:
