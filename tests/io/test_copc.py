@@ -214,8 +214,8 @@ def test_a_cropped_copc_of_a_copc_is_valid(tmp_path):
 
 def test_the_waveform_refusal_names_the_output(tmp_path):
     from fgcloud.errors import OutputError
-    from fgcloud.io.writer import OutputSet, output_header
     from fgcloud.io.reader import open_cloud
+    from fgcloud.io.writer import OutputSet, output_header
 
     cloud = open_cloud(SAMPLE)
     try:
