@@ -125,8 +125,9 @@ def extent(clouds: Sequence) -> tuple[float, float, float, float]:
     return float(mins[0]), float(mins[1]), float(maxs[0]), float(maxs[1])
 
 
-def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None) -> bytes:
-    """The PNG bytes of the top-down view of ``clouds`` (streamed), legend included."""
+def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None, class_dim: str = "classification") -> bytes:
+    """The PNG bytes of the top-down view of ``clouds`` (streamed), legend included. ``class_dim``: the
+    dimension holding the class codes (``segment --write extra-dim`` draws its ``pred_class``)."""
     if by not in BY:
         raise OptionError(f"--by must be one of {', '.join(BY)} (got {by!r})")
     if not 16 <= size <= 16384:
@@ -135,7 +136,10 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None)
     if not live:
         raise InputError(f"{clouds[0].name}: no points to draw" if len(clouds) == 1 else
                          f"the {len(clouds)} inputs have no points to draw")
-    units = {c.crs.name for c in live}
+    units = {c.crs.name for c in live if c.crs.name}
+    if len(units) > 1:
+        raise InputError(f"the inputs are in {len(units)} different CRSs ({', '.join(sorted(units)[:3])}): a preview "
+                         "draws one CRS; preview them one by one")
     x0, y0, x1, y1 = extent(live)
     span = max(x1 - x0, y1 - y0)
     if not math.isfinite(span):
@@ -154,7 +158,9 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None)
             x, y, z = np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)
             values = None
             if by == "class":
-                values = np.asarray(rec.classification).astype(np.int32)
+                if class_dim not in dims:
+                    raise InputError(f"{cloud.name}: has no {class_dim} dimension to draw")
+                values = np.asarray(rec[class_dim]).astype(np.int32)
             elif by == "intensity":
                 values = np.asarray(rec.intensity).astype(np.float64)
             raster.add(x, y, z, values)
@@ -163,16 +169,20 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None)
     image, info = raster.rgb()
     names = [Path(c.name).name for c in live]
     title = names[0] if len(names) == 1 else f"{len(names)} files"
-    factor = max(1, size // max(raster.width, raster.height))
-    if factor > 1:
-        image = np.repeat(np.repeat(image, factor, axis=0), factor, axis=1)
+    # enlarged (nearest) so that the longer side is ``size`` pixels
+    factor = size / max(raster.width, raster.height)
+    if factor != 1:
+        from PIL import Image
+
+        shape = (max(1, round(raster.width * factor)), max(1, round(raster.height * factor)))
+        image = np.asarray(Image.fromarray(image, "RGB").resize(shape, Image.Resampling.NEAREST))
     per_unit = {c.crs.metres_per_unit for c in live}
     unit = {1.0: "m", 0.3048: "ft", 1200 / 3937: "US ft"}.get(next(iter(per_unit)), "file units") \
         if len(per_unit) == 1 and None not in per_unit else "file units"
     return _png(image, info, raster, title, units, by, factor, unit)
 
 
-def _png(image: np.ndarray, info: dict, raster: Raster, title: str, crs_names: set, by: str, factor: int,
+def _png(image: np.ndarray, info: dict, raster: Raster, title: str, crs_names: set, by: str, factor: float,
          unit: str) -> bytes:
     from PIL import Image, ImageDraw, ImageFont
 
@@ -189,14 +199,15 @@ def _png(image: np.ndarray, info: dict, raster: Raster, title: str, crs_names: s
 
     def line(text: str, colour=(0, 0, 0)) -> None:
         nonlocal y
-        draw.text((left, y), text[:40], fill=colour, font=font)
+        draw.text((left, y), text[:36], fill=colour, font=font)
         y += 18
 
-    line(title[-40:])
+    line(title if len(title) <= 36 else "..." + title[-33:])
     line(f"{raster.points:,} points, north up")
-    line(f"pixel {raster.pixel:.3g} {unit}" + (f" (drawn x{factor})" if factor > 1 else ""))
-    if len(crs_names) == 1:
-        line(next(iter(crs_names))[:40])
+    line(f"pixel {raster.pixel:.3g} {unit}" + (f" (drawn x{factor:.3g})" if factor > 1 else ""))
+    name = next(iter(crs_names)) if crs_names else "no CRS (coordinates as stored)"
+    for start in range(0, min(len(name), 68), 34):  # at most two lines of the panel's width
+        line(name[start:start + 34])
     y += 8
     if by == "class":
         total = sum(info["classes"].values()) or 1
@@ -233,6 +244,7 @@ def _png(image: np.ndarray, info: dict, raster: Raster, title: str, crs_names: s
     return out.getvalue()
 
 
-def check_png_target(target: str) -> None:
-    if target != "-" and not target.lower().endswith(".png"):
-        raise OptionError(f"{target}: a preview is a PNG image: give a .png name (or '-' for stdout)")
+def check_png_target(target: str, stdout: bool = True) -> None:
+    if (target == "-" and not stdout) or (target != "-" and not target.lower().endswith(".png")):
+        raise OptionError(f"{target}: a preview is a PNG image: give a .png file name"
+                          + (" (or '-' for stdout)" if stdout else ""))

@@ -241,3 +241,59 @@ def test_catalog_leaves_out_files_outside_the_box(tmp_path):
     assert r.returncode == 0, r.stderr
     assert len(records(out / written[0])) < len(got)
     assert work_folders(tmp_path) == []
+
+
+# -- found by an attacker-style review ------------------------------------------------------------------
+@pytest.mark.parametrize("text", ['{"type":"Polygon","coordinates":' + "[" * 100_000 + "]" * 100_000 + "}",
+                                  "[" * 100_000 + "]" * 100_000])
+def test_deeply_nested_geojson_is_one_line_error(tmp_path, text):
+    with pytest.raises(OptionError, match="nested too deeply"):
+        parse_crop(None, _geojson(tmp_path, text))
+
+
+def test_one_bracket_pair_is_ambiguous_and_a_bom_is_fine(tmp_path):
+    with pytest.raises(OptionError, match="ambiguous"):
+        parse_crop("[1,2,3,4]", None)
+    square = '{"type": "Polygon", "coordinates": [[[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]]]}'
+    path = tmp_path / "bom.geojson"
+    path.write_bytes(b"\xef\xbb\xbf" + square.encode())
+    assert parse_crop(None, str(path)).box() == (0.0, 0.0, 1.0, 1.0)
+
+
+def test_a_polygon_declared_in_wgs84_is_refused(tmp_path):
+    doc = {"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::4326"}},
+           "features": [{"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [
+               [[770510, 6277510], [770530, 6277510], [770530, 6277530], [770510, 6277510]]]}}]}
+    with pytest.raises(OptionError, match="longitude/latitude"):
+        parse_crop(None, _geojson(tmp_path, doc))
+
+
+def test_messages_print_the_crop_in_full():
+    assert parse_crop("770510,6277510,770530.25,6277530", None).describe() == "--bounds 770510,6277510,770530.25,6277530"
+
+
+def test_stats_of_an_empty_crop_is_an_error_and_a_crop_describes_its_file(tmp_path):
+    path = shared("io/lone-star.copc.laz")
+    r = fgcloud("stats", "--json", "--no-duplicates", path, "--bounds", "1,2,3,4", tmp=tmp_path)
+    assert r.returncode == 2 and r.stdout.strip() in ("", "[]") and "no point lies inside" in r.stderr
+    r = fgcloud("stats", "--json", "--no-duplicates", path, "--bounds", "515380,4918350,515385,4918355", tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)[0]
+    assert doc["format"] == "laz (COPC)" and doc["evlrs"] == 1  # the input's, not the crop copy's
+    assert 0 < doc["points"] < doc["crop"]["of_points"] == 518_862
+
+
+def test_merge_and_preview_read_only_the_files_that_meet_the_box(tmp_path, monkeypatch):
+    from fgcloud.io import open_clouds
+
+    folder = shared(TILES)
+    files = sorted(str(p) for p in folder.glob("*.laz"))
+    crop = parse_crop("770510,6277510,770530,6277530", None)
+    with open_clouds(files, crop=crop, skip_outside=True) as clouds:
+        assert len(clouds) == 1 and clouds[0].name.endswith("77050_627755_LA93_IGN69.laz")
+    r = fgcloud("sample", folder, "-o", tmp_path / "m.laz", "--catalog", "merge", "--method", "random", "--ratio",
+                "1", "--bounds", "770540,6277540,770560,6277560", "-q", tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "no point lies inside" not in r.stderr
+    las = laspy.read(tmp_path / "m.laz")
+    assert len(las.points) == sum(len(inside(Path(f), box_of("770540,6277540,770560,6277560"))) for f in files)

@@ -91,7 +91,7 @@ def test_stdout_and_errors(tmp_path):
     r = fgcloud("preview", SAMPLE, "-o", "-", "--size", "64", "--by", "height", tmp=tmp_path)
     assert r.returncode == 0 and r.stdout[:8] == b"\x89PNG\r\n\x1a\n"
     r = fgcloud("preview", SAMPLE, "-o", tmp_path / "x.jpg", tmp=tmp_path)
-    assert r.returncode == 2 and b"give a .png name" in r.stderr and not (tmp_path / "x.jpg").exists()
+    assert r.returncode == 2 and b"give a .png file name" in r.stderr and not (tmp_path / "x.jpg").exists()
     (tmp_path / "y.png").write_bytes(b"keep")
     r = fgcloud("preview", SAMPLE, "-o", tmp_path / "y.png", tmp=tmp_path)
     assert r.returncode == 2 and b"exists" in r.stderr and (tmp_path / "y.png").read_bytes() == b"keep"
@@ -117,3 +117,44 @@ def test_segment_writes_a_preview_of_its_labels(tmp_path, tiny_weights):
     out.unlink()
     r = fgcloud("segment", SAMPLE, "-o", out, "--weights", tiny_weights, "--preview", png, tmp=tmp_path)
     assert r.returncode == 2 and b"--preview" in r.stderr and not out.exists()
+
+
+def test_a_file_without_crs_and_the_size_asked(tmp_path):
+    cloud = open_cloud(shared("io/sample_nc.las"))
+    try:
+        assert cloud.crs.name is None
+        png = render([cloud], by="height", size=300)
+    finally:
+        cloud.close()
+    image = Image.open(io.BytesIO(png))
+    assert image.format == "PNG"
+    arr = np.asarray(image.convert("RGB"))
+    # the raster's longer side is the --size asked (the legend panel is beside it)
+    drawn = (arr != 255).any(axis=2)
+    cols, rows = np.flatnonzero(drawn[:, :300].any(axis=0)), np.flatnonzero(drawn[:, :300].any(axis=1))
+    assert max(cols.max() + 1, rows.max() + 1) >= 290
+
+
+def test_files_in_different_crs_are_refused():
+    a, b = open_cloud(shared("als/au/house.laz")), open_cloud(shared("als/forest/MixedConifer.laz"))
+    try:
+        with pytest.raises(InputError, match="different CRSs"):
+            render([a, b])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_segment_extra_dim_preview_draws_the_predictions(tmp_path, tiny_weights):
+    out, png = tmp_path / "labels.laz", tmp_path / "labels.png"
+    r = fgcloud("segment", SAMPLE, "-o", out, "--weights", tiny_weights, "--write", "extra-dim", "--preview", png,
+                "-q", tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    cloud = open_cloud(out)
+    try:
+        assert Image.open(png).tobytes() == Image.open(io.BytesIO(render([cloud], class_dim="pred_class"))).tobytes()
+        assert Image.open(png).tobytes() != Image.open(io.BytesIO(render([cloud]))).tobytes()
+    finally:
+        cloud.close()
+    r = fgcloud("segment", SAMPLE, "-o", tmp_path / "x.laz", "--weights", tiny_weights, "--preview", "-", tmp=tmp_path)
+    assert r.returncode == 2 and b"give a .png file name" in r.stderr and b"stdout" not in r.stderr

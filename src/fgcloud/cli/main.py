@@ -175,7 +175,7 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
         raise OptionError("--executor dask runs a catalog (several inputs, --catalog per-file) file by file")
     if mode == "per-file" and output == "-":
         raise OptionError("-o -: a catalog writes one file per input into a folder; give -o FOLDER")
-    with open_clouds(paths, tmp_dir, crop=crop if mode != "per-file" else None) as clouds:
+    with open_clouds(paths, tmp_dir, crop=crop if mode != "per-file" else None, skip_outside=mode == "merge") as clouds:
         outside = []
         if crop is not None and mode == "per-file":
             from fgcloud.io.crop import meets
@@ -302,8 +302,20 @@ def stats(
                     from fgcloud.io.crop import crop_cloud
 
                     whole, cloud = cloud, crop_cloud(cloud, crop)
-                    whole.close()
-                results.append(file_stats(cloud, duplicates=duplicates))
+                    try:
+                        if cloud.point_count == 0:
+                            raise InputError(cloud.warnings.pop())
+                        results.append(file_stats(cloud, duplicates=duplicates))
+                        # what the file is, not the crop's uncompressed copy: its format, header and records
+                        h = whole.header
+                        results[-1].update({"format": whole.format + (" (COPC)" if whole.is_copc else ""),
+                                            "version": str(h.version), "vlrs": len(h.vlrs),
+                                            "evlrs": len(h.evlrs or [])})
+                        results[-1]["crop"] = {"of_points": whole.point_count, "region": crop.describe()}
+                    finally:
+                        whole.close()
+                else:
+                    results.append(file_stats(cloud, duplicates=duplicates))
             finally:
                 cloud.close()
             warn([cloud], "stats")
@@ -830,7 +842,8 @@ def segment(
     if preview is not None:
         drawn = [output] if rep is not None else sorted(str(p) for p in Path(output).iterdir()
                                                         if p.suffix.lower() in (".las", ".laz", ".ply"))
-        _write_preview(drawn, preview, "class", 2048, force, quiet, "segment")
+        labels = f"{dim_prefix}pred_class" if _v(write) == "extra-dim" else "classification"
+        _write_preview(drawn, preview, "class", 2048, force, quiet, "segment", class_dim=labels)
     if rep is None:
         return
     n = max(rep.points, 1)
@@ -844,22 +857,25 @@ def _check_preview(preview: str, output: str, force: bool) -> None:
     from fgcloud.io.writer import check_target
     from fgcloud.preview import check_png_target
 
-    check_png_target(preview)
-    if preview == "-" or output == "-":
-        raise OptionError("--preview needs -o FILE and a PNG file name (it draws the written output)")
+    check_png_target(preview, stdout=False)
+    if output == "-":
+        raise OptionError("--preview needs -o FILE (it draws the written output, which -o - does not keep)")
     check_target(preview, [], force, what="--preview")
 
 
 def _write_preview(files: list[str], target: str, by: str, size: int, force: bool, quiet: bool, command: str,
-                   crop=None, tmp_dir: str | None = None) -> None:
+                   crop=None, tmp_dir: str | None = None, class_dim: str = "classification") -> None:
     from fgcloud.io import open_clouds
     from fgcloud.io.writer import OutputSet, check_target
     from fgcloud.preview import render
 
-    with open_clouds(files, tmp_dir, crop=crop) as clouds:
+    with open_clouds(files, tmp_dir, crop=crop, skip_outside=len(files) > 1) as clouds:
         check_target(target, clouds, force, what="" if command == "preview" else "--preview")
+        if crop is not None and not sum(c.point_count for c in clouds):
+            raise InputError(clouds[0].warnings[-1] if len(clouds) == 1 else
+                             f"no point of the {len(clouds)} inputs lies inside {crop.describe()}")
         with stage_progress(sum(c.point_count for c in clouds), quiet) as progress:
-            png = render(clouds, by=by, size=size, progress=progress)
+            png = render(clouds, by=by, size=size, progress=progress, class_dim=class_dim)
         with OutputSet(force) as outputs:
             outputs.add_bytes(target, png)
     if not quiet and target != "-":

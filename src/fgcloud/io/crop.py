@@ -41,7 +41,7 @@ class Crop:
     def describe(self) -> str:
         parts = []
         if self.bounds is not None:
-            parts.append("--bounds " + ",".join(f"{v:g}" for v in self.bounds))
+            parts.append("--bounds " + ",".join(f"{v:.15g}" for v in self.bounds))
         if self.polygon_file is not None:
             parts.append(f"--polygon {self.polygon_file}")
         return " and ".join(parts)
@@ -106,7 +106,10 @@ def parse_crop(bounds: str | None, polygon: str | None) -> Crop | None:
 
 def _parse_bounds(text: str) -> tuple[float, float, float, float]:
     """``xmin,ymin,xmax,ymax``, or PDAL's ``([xmin, xmax], [ymin, ymax])``."""
-    pdal = "[" in text
+    pdal = text.count("[") >= 2  # ([xmin, xmax], [ymin, ymax]); one bracket pair would be ambiguous
+    if "[" in text and not pdal:
+        raise OptionError(f"--bounds {text}: ambiguous: give xmin,ymin,xmax,ymax without brackets, or PDAL's "
+                          "([xmin, xmax], [ymin, ymax])")
     raw = text
     for ch in "()[]":
         raw = raw.replace(ch, " ")
@@ -139,10 +142,19 @@ def _read_polygon(path: str) -> str:
     if p.stat().st_size > 64 << 20:
         raise OptionError(f"--polygon {path}: larger than 64 MB; simplify the polygon first")
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
+        doc = json.loads(p.read_text(encoding="utf-8-sig"))  # a byte-order mark, as some editors write, is fine
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise OptionError(f"--polygon {path}: not GeoJSON ({type(exc).__name__}: {exc})") from None
-    geometries = _geometries(doc, path)
+    except RecursionError:
+        raise OptionError(f"--polygon {path}: nested too deeply to be GeoJSON") from None
+    declared = json.dumps(doc.get("crs")) if isinstance(doc, dict) and doc.get("crs") is not None else ""
+    if any(tag in declared for tag in ("CRS84", "4326", "4979")):
+        raise OptionError(f"--polygon {path}: declares WGS 84 longitude/latitude (its 'crs' member); fgcloud crops "
+                          "in the point file's own CRS: reproject the polygon to it (e.g. ogr2ogr -t_srs)")
+    try:
+        geometries = _geometries(doc, path)
+    except RecursionError:
+        raise OptionError(f"--polygon {path}: nested too deeply to be GeoJSON") from None
     shapes = []
     for g in geometries:
         if not isinstance(g, dict) or g.get("type") not in ("Polygon", "MultiPolygon"):
@@ -150,6 +162,8 @@ def _read_polygon(path: str) -> str:
             raise OptionError(f"--polygon {path}: a {kind} geometry; only Polygon and MultiPolygon crop")
         try:
             shape = shapely.from_geojson(json.dumps(g))
+        except RecursionError:
+            raise OptionError(f"--polygon {path}: nested too deeply to be GeoJSON") from None
         except Exception as exc:  # shapely.errors.GEOSException and friends: any malformed geometry
             raise OptionError(f"--polygon {path}: a malformed {g.get('type')} ({exc})") from None
         coords = shapely.get_coordinates(shape)

@@ -257,11 +257,14 @@ def open_cloud(source: str | Path, tmp_dir: str | None = None) -> PointCloud:
 
 
 @contextlib.contextmanager
-def open_clouds(sources: list[str | Path], tmp_dir: str | None = None, crop=None) -> Iterator[list[PointCloud]]:
+def open_clouds(sources: list[str | Path], tmp_dir: str | None = None, crop=None,
+                skip_outside: bool = False) -> Iterator[list[PointCloud]]:
     """Open several inputs at once (all validated before any work starts) and close them after.
 
     With ``crop`` (``fgcloud.io.crop.Crop``) the clouds given are the inputs cropped to it
-    (``crop_cloud``: copies of the points inside, named and identified as their inputs)."""
+    (``crop_cloud``: copies of the points inside, named and identified as their inputs); with
+    ``skip_outside`` the inputs whose header box misses the crop are left out, unread (one at least
+    stays, so that an empty crop is reported on it)."""
     if sum(str(s) == STDIO for s in sources) > 1:
         raise InputError("-: standard input can be given only once")
     opened: list[PointCloud] = []
@@ -270,9 +273,10 @@ def open_clouds(sources: list[str | Path], tmp_dir: str | None = None, crop=None
         for s in sources:
             opened.append(open_cloud(s, tmp_dir))
         if crop is not None:
-            from fgcloud.io.crop import crop_cloud
+            from fgcloud.io.crop import crop_cloud, meets
 
-            for cloud in opened:
+            chosen = [c for c in opened if meets(c, crop)] if skip_outside else opened
+            for cloud in chosen or opened[:1]:
                 cropped.append(crop_cloud(cloud, crop, tmp_dir))
         yield cropped if crop is not None else opened
     finally:
