@@ -103,3 +103,20 @@ def test_resume_on_dask_and_dask_missing(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_dask)
     res = invoke("ground", "-q", SHARED / GRID, "-o", tmp_path / "x", "--executor", "dask")
     assert res.exit_code == 2 and "pip install 'fgcloud[dask]'" in res.stderr
+
+
+def test_a_local_cluster_leaves_no_scratch_space(tmp_path, monkeypatch):
+    """Dask's dask-scratch-space/ used to stay in the temp folder after every local-cluster run."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    r = subprocess.run([sys.executable, "-m", "fgcloud", "filter", "-q", SHARED / GRID, "-o", tmp_path / "out",
+                        "--executor", "dask", "--scheduler", "local:2"], capture_output=True, text=True, cwd=REPO,
+                       env=dict(os.environ, TMPDIR=str(tmp)), timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "out").glob("*.laz"))) == 6
+    assert sorted(p.name for p in tmp.iterdir()) == []

@@ -56,14 +56,24 @@ class DaskExecutor:
         self.retries, self.log = retries, log
         self.scheduler = scheduler
         self._cluster = None
+        self._scratch = None
         if scheduler.startswith("local"):
             _, _, n = scheduler.partition(":")
             try:
                 workers = int(n) if n else 2
             except ValueError:
                 raise OptionError(f"--scheduler {scheduler}: local:N with N worker processes") from None
+            from fgcloud.runner.workdir import WorkFolder
+
+            # the workers' scratch space in a locked work folder of our own, removed on close (Dask's default,
+            # dask-scratch-space/ in the temp folder, stays behind)
+            import dask
+
+            self._scratch = WorkFolder()
+            scratch = str(self._scratch.__enter__())
+            dask.config.set({"temporary-directory": scratch})
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=50)
+                                         dashboard_address=None, silence_logs=50, local_directory=scratch)
             self.client = Client(self._cluster)
         else:
             try:
@@ -105,3 +115,6 @@ class DaskExecutor:
         self.client.close()
         if self._cluster is not None:
             self._cluster.close()
+        if self._scratch is not None:
+            self._scratch.__exit__()
+            self._scratch = None
