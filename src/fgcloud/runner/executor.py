@@ -63,11 +63,11 @@ class DaskExecutor:
                 workers = int(n) if n else 2
             except ValueError:
                 raise OptionError(f"--scheduler {scheduler}: local:N with N worker processes") from None
-            from fgcloud.runner.workdir import WorkFolder
-
             # the workers' scratch space in a locked work folder of our own, removed on close (Dask's default,
             # dask-scratch-space/ in the temp folder, stays behind)
             import dask
+
+            from fgcloud.runner.workdir import WorkFolder
 
             self._scratch = WorkFolder()
             scratch = str(self._scratch.__enter__())
