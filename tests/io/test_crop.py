@@ -297,3 +297,19 @@ def test_merge_and_preview_read_only_the_files_that_meet_the_box(tmp_path, monke
     assert "no point lies inside" not in r.stderr
     las = laspy.read(tmp_path / "m.laz")
     assert len(las.points) == sum(len(inside(Path(f), box_of("770540,6277540,770560,6277560"))) for f in files)
+
+
+def test_a_catalog_file_whose_box_meets_the_polygon_but_no_point_gets_no_output(tmp_path):
+    folder = shared(TILES)
+    triangle = {"type": "Polygon", "coordinates": [[[770500, 6277500], [770599, 6277500], [770500, 6277599],
+                                                    [770500, 6277500]]]}
+    out = tmp_path / "out"
+    r = fgcloud("sample", folder, "-o", out, "--method", "random", "--ratio", "1", "--polygon",
+                _geojson(tmp_path, triangle), tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "have no point inside" in r.stderr
+    written = sorted(p.name for p in out.glob("*.laz"))
+    assert "test_data_77055_627760_LA93_IGN69.laz" not in written  # its box meets the triangle's, no point does
+    assert all(len(records(out / n)) > 0 for n in written) and len(written) >= 2
+    manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
+    assert sorted(Path(k).name for k in manifest["files"]) == written

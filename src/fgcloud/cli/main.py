@@ -220,6 +220,8 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
         warn(clouds, command)
     if mode == "per-file":
         if not quiet:
+            if rep.empty:
+                say(f"fgcloud {command}: {len(rep.empty)} files have no point inside {crop.describe()}: no output")
             say(f"fgcloud {command}: {len(rep.files)} files done, {len(rep.skipped)} already done (--resume), into "
                 f"{output}; {rep.timings['total']:.1f} s")
         return None

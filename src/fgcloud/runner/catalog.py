@@ -258,13 +258,16 @@ def options_key(stage_args, crop=None) -> str:
 class CatalogReport:
     files: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
+    #: inputs with no point inside ``--bounds``/``--polygon`` (no output written)
+    empty: list = field(default_factory=list)
     strips: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     executor: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"files": self.files, "skipped": self.skipped, "strips": self.strips, "timings_s": self.timings,
+        return {"files": self.files, "skipped": self.skipped, "empty": self.empty, "strips": self.strips,
+                "timings_s": self.timings,
                 "warnings": self.warnings, "executor": self.executor}
 
 
@@ -339,6 +342,8 @@ def file_job(job: FileJob, progress: Progress | None = None) -> dict:
     t = time.perf_counter()
     cloud = _open(job.input, job.crop, job.tmp_dir)
     try:
+        if job.crop is not None and cloud.point_count == 0:  # its box met the crop's, but no point is inside
+            return {"index": job.index, "input": cloud.name, "empty": True, "warnings": []}
         stages = _stages_for(job.stage_args)
         origin = np.asarray(job.origin)
 
@@ -405,6 +410,9 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
             with more_work():  # a file's commit defers a stop signal; it stops the catalog once recorded
                 for result in executor.files(jobs, progress):
                     cloud = by_index[result["index"]]
+                    if result.get("empty"):  # no output for a file with no point inside the crop
+                        report.empty.append(result["input"])
+                        continue
                     manifest.record(cloud, result["output"], result.pop("size"), result.pop("sha256"))
                     cloud.warnings.extend(w for w in result.pop("warnings") if w not in cloud.warnings)
                     report.files.append(result)

@@ -100,8 +100,9 @@ class DaskExecutor:
         for future in as_completed(futures):
             result = future.result()
             done += 1
-            points += result["points_in"]
-            self.ran.setdefault(f"{result['host']}:{result['pid']}", []).append(result["output"])
+            if not result.get("empty"):  # (a file with no point inside the crop has no output)
+                points += result["points_in"]
+                self.ran.setdefault(f"{result['host']}:{result['pid']}", []).append(result["output"])
             if self.log:
                 rate = points / max(time.perf_counter() - t0, 1e-9)
                 self.log(f"fgcloud: {done}/{len(jobs)} files done, {rate:,.0f} points/s")
