@@ -403,7 +403,9 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
         for i in todo:
             neighbours = tuple((j, entries[j], str(strips[j])) for j in near[i])
             jobs.append(FileJob(i, str(clouds[i].path), targets[i], stage_args, width, origin, entries[i],
-                                neighbours, options.tile_points, options.force or resume, options.tmp_dir,
+                                # force: every target was checked above; one that exists now was written by an
+                                # earlier attempt of this job (a worker killed after its commit, then retried)
+                                neighbours, options.tile_points, True, options.tmp_dir,
                                 options.chunk_points, crop))
         by_index = {i: c for i, c in enumerate(clouds)}
         try:
