@@ -214,7 +214,9 @@ def _png(image: np.ndarray, info: dict, raster: Raster, title: str, crs_names: s
         for code, n in info["classes"].items():
             colour = CLASS_COLOURS.get(code, _hashed_colour(code))
             draw.rectangle((left, y + 2, left + 14, y + 14), fill=colour, outline=(0, 0, 0))
-            draw.text((left + 20, y), f"{code} {class_name(code)} {100 * n / total:.1f}%"[:34], fill=(0, 0, 0), font=font)
+            # the share first: a long class name is what gets cut at the panel's edge
+            draw.text((left + 20, y), f"{code} {100 * n / total:.1f}% {class_name(code)}"[:34], fill=(0, 0, 0),
+                      font=font)
             y += 18
             if y > panel_h - 60:
                 line("...")

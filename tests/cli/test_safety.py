@@ -217,7 +217,8 @@ def test_a_catalog_stops_on_a_signal_after_its_first_file(tmp_path, sig):
     if proc.returncode == 0 and len(written) == len(list(tiles.glob("*.laz"))):
         pytest.skip("the catalog finished before the signal arrived")
     assert proc.returncode == 128 + sig, err
-    assert len(lines(err)) == 1 and f"{len(written)} files were written" in err, err
+    said = f"{len(written)} files were written" if len(written) > 1 else "1 file was written"
+    assert len(lines(err)) == 1 and said in err, err
     manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
     assert sorted(Path(k).name for k in manifest["files"]) == written
     assert leftovers(out) == [".fgcloud-manifest.json"]  # no partial output beside the whole files

@@ -307,9 +307,46 @@ def test_a_catalog_file_whose_box_meets_the_polygon_but_no_point_gets_no_output(
     r = fgcloud("sample", folder, "-o", out, "--method", "random", "--ratio", "1", "--polygon",
                 _geojson(tmp_path, triangle), tmp=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "have no point inside" in r.stderr
+    assert "1 file has no point inside" in r.stderr
     written = sorted(p.name for p in out.glob("*.laz"))
     assert "test_data_77055_627760_LA93_IGN69.laz" not in written  # its box meets the triangle's, no point does
     assert all(len(records(out / n)) > 0 for n in written) and len(written) >= 2
     manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
     assert sorted(Path(k).name for k in manifest["files"]) == written
+
+
+def test_points_on_a_slanted_edge_are_kept(tmp_path):
+    """The boundary is included also where rounding puts an edge point 1e-10 m outside (shapely alone drops it)."""
+    path = shared(TILES + "/test_data_77050_627760_LA93_IGN69.laz")
+    triangle = [[770500, 6277500], [770599, 6277500], [770500, 6277599], [770500, 6277500]]
+    crop = parse_crop(None, _geojson(tmp_path, {"type": "Polygon", "coordinates": [triangle]}))
+    las = laspy.read(path)
+    X, Y = np.asarray(las.X, dtype=np.int64), np.asarray(las.Y, dtype=np.int64)  # exact, in 0.01 m units
+    sx, sy = las.header.scales[:2]
+    ox, oy = las.header.offsets[:2]
+    # x + y <= 770500 + 6277599 in exact integer arithmetic (the hypotenuse), and the two legs
+    ix = np.round((770500 - ox) / sx).astype(np.int64)
+    iy = np.round((6277500 - oy) / sy).astype(np.int64)
+    s = np.round((770500 + 6277599 - ox - oy) / sx).astype(np.int64)
+    want = (X >= ix) & (Y >= iy) & (X + Y <= s)
+    on_edge = int(((X + Y) == s).sum())
+    assert on_edge > 5
+    got = crop.mask(np.asarray(las.x), np.asarray(las.y))
+    assert np.array_equal(got, want)
+
+
+def test_a_polygon_in_another_declared_crs_is_refused(tmp_path):
+    path = shared(TILES + "/test_data_77050_627755_LA93_IGN69.laz")
+    doc = {"type": "Polygon", "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32612"}},
+           "coordinates": [[[770510, 6277510], [770530, 6277510], [770530, 6277530], [770510, 6277510]]]}
+    r = fgcloud("stats", path, "--polygon", _geojson(tmp_path, doc), tmp=tmp_path)
+    assert r.returncode == 2 and "EPSG:32612" in r.stderr and "EPSG:2154" in r.stderr
+    doc["crs"]["properties"]["name"] = "urn:ogc:def:crs:EPSG::2154"  # the file's own: fine
+    r = fgcloud("stats", path, "--polygon", _geojson(tmp_path, doc), tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+
+
+def test_a_mosaic_far_from_every_file_blames_none(tmp_path):
+    folder = shared(TILES)
+    r = fgcloud("preview", folder, "-o", tmp_path / "p.png", "--bounds", "0,0,10,10", tmp=tmp_path)
+    assert r.returncode == 2 and "no input's header box meets --bounds 0,0,10,10 (6 files)" in r.stderr

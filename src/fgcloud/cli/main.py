@@ -187,6 +187,8 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
             if outside and not quiet:
                 say(f"fgcloud {command}: {len(outside)} of {len(outside) + len(clouds)} files lie outside "
                     f"{crop.describe()} (header boxes): left out")
+        if crop is not None and mode == "merge" and any(c.point_count for c in clouds):
+            clouds = [c for c in clouds if c.point_count]  # a file with no point inside adds nothing to a merge
         total = sum(c.point_count for c in clouds)
         if crop is not None and mode != "per-file" and total == 0:
             raise InputError(clouds[0].warnings.pop() if len(clouds) == 1 else
@@ -221,7 +223,9 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
     if mode == "per-file":
         if not quiet:
             if rep.empty:
-                say(f"fgcloud {command}: {len(rep.empty)} files have no point inside {crop.describe()}: no output")
+                n = len(rep.empty)
+                say(f"fgcloud {command}: {n} file{'s have' if n > 1 else ' has'} no point inside {crop.describe()}: "
+                    "no output")
             say(f"fgcloud {command}: {len(rep.files)} files done, {len(rep.skipped)} already done (--resume), into "
                 f"{output}; {rep.timings['total']:.1f} s")
         return None
@@ -1039,7 +1043,8 @@ def main() -> None:
         from fgcloud.runner import signals
 
         done = signals.files_committed
-        say(f"fgcloud: interrupted ({name}); " + (f"{done} files were written before it, each whole and in the output "
+        say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before it, "
+                                                  "each whole and in the output "
                                                   "folder's manifest (--resume goes on from there)" if done else
                                                   "no output was written"))
         _done()

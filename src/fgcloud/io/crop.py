@@ -28,6 +28,8 @@ from fgcloud.errors import OptionError
 
 #: points decoded per COPC read (a batch of octree nodes)
 COPC_BATCH_POINTS = 1 << 20
+#: a point this close to a polygon's boundary (file units) is on it: floating-point rounding, not distance
+BOUNDARY_TOLERANCE = 1e-8
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,8 @@ class Crop:
     bounds: tuple[float, float, float, float] | None = None
     polygon: str | None = None
     polygon_file: str | None = None
+    #: the EPSG code the GeoJSON's (old-style) ``crs`` member names, if any: checked against each file's
+    polygon_epsg: int | None = None
 
     def describe(self) -> str:
         parts = []
@@ -80,11 +84,17 @@ class Crop:
             import shapely
 
             at = np.flatnonzero(keep)
-            keep[at] = shapely.intersects_xy(geom, x[at], y[at])
+            inside = shapely.intersects_xy(geom, x[at], y[at])
+            # the boundary is included: a point on a slanted edge can miss it by a rounding error (1e-10 m)
+            near = at[~inside]
+            if len(near):
+                inside[~inside] = shapely.dwithin(geom, shapely.points(x[near], y[near]), BOUNDARY_TOLERANCE)
+            keep[at] = inside
         return keep
 
     def __getstate__(self):
-        return {"bounds": self.bounds, "polygon": self.polygon, "polygon_file": self.polygon_file}
+        return {"bounds": self.bounds, "polygon": self.polygon, "polygon_file": self.polygon_file,
+                "polygon_epsg": self.polygon_epsg}
 
     def __setstate__(self, state):
         for k, v in state.items():
@@ -94,10 +104,10 @@ class Crop:
 def parse_crop(bounds: str | None, polygon: str | None) -> Crop | None:
     """The crop of ``--bounds xmin,ymin,xmax,ymax`` and ``--polygon FILE.geojson``, or None for neither."""
     box = _parse_bounds(bounds) if bounds is not None else None
-    text = _read_polygon(polygon) if polygon is not None else None
+    text, epsg = _read_polygon(polygon) if polygon is not None else (None, None)
     if box is None and text is None:
         return None
-    crop = Crop(box, text, polygon)
+    crop = Crop(box, text, polygon, epsg)
     x0, y0, x1, y1 = crop.box()
     if not (x0 <= x1 and y0 <= y1):
         raise OptionError(f"{crop.describe()}: the box and the polygon do not overlap: no point could be kept")
@@ -132,8 +142,9 @@ def _parse_bounds(text: str) -> tuple[float, float, float, float]:
     return (x0, y0, x1, y1)
 
 
-def _read_polygon(path: str) -> str:
-    """The polygon(s) of a GeoJSON file as one GeoJSON geometry text; errors name the file."""
+def _read_polygon(path: str) -> tuple[str, int | None]:
+    """The polygon(s) of a GeoJSON file as one GeoJSON geometry text, and the EPSG code its ``crs`` member
+    names (or None); errors name the file."""
     import shapely
 
     p = Path(path)
@@ -151,6 +162,10 @@ def _read_polygon(path: str) -> str:
     if any(tag in declared for tag in ("CRS84", "4326", "4979")):
         raise OptionError(f"--polygon {path}: declares WGS 84 longitude/latitude (its 'crs' member); fgcloud crops "
                           "in the point file's own CRS: reproject the polygon to it (e.g. ogr2ogr -t_srs)")
+    import re
+
+    code = re.search(r"EPSG:+(\d+)", declared, re.IGNORECASE)
+    epsg = int(code.group(1)) if code else None
     try:
         geometries = _geometries(doc, path)
     except RecursionError:
@@ -177,7 +192,7 @@ def _read_polygon(path: str) -> str:
     if not shapes:
         raise OptionError(f"--polygon {path}: no polygon in the file")
     union = shapely.union_all(shapes)
-    return shapely.to_geojson(union)
+    return shapely.to_geojson(union), epsg
 
 
 def _geometries(doc, path: str) -> list:
@@ -207,6 +222,10 @@ def crop_cloud(cloud, crop: Crop, tmp_dir: str | None = None):
     from fgcloud.runner.workdir import WorkFolder
     from fgcloud.tiling.engine import convert_records
 
+    file_epsg = cloud.crs.epsg
+    if crop.polygon_epsg is not None and file_epsg is not None and crop.polygon_epsg != file_epsg:
+        raise OptionError(f"--polygon {crop.polygon_file}: its 'crs' member says EPSG:{crop.polygon_epsg}, {cloud.name} "
+                          f"is in EPSG:{file_epsg}: reproject the polygon to the file's CRS")
     folder = WorkFolder(tmp_dir)
     path = folder.__enter__() / "crop.las"
     kept = 0

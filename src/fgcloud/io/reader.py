@@ -276,6 +276,8 @@ def open_clouds(sources: list[str | Path], tmp_dir: str | None = None, crop=None
             from fgcloud.io.crop import crop_cloud, meets
 
             chosen = [c for c in opened if meets(c, crop)] if skip_outside else opened
+            if not chosen and len(opened) > 1:
+                raise InputError(f"no input's header box meets {crop.describe()} ({len(opened)} files)")
             for cloud in chosen or opened[:1]:
                 cropped.append(crop_cloud(cloud, crop, tmp_dir))
         yield cropped if crop is not None else opened
