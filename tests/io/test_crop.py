@@ -350,3 +350,17 @@ def test_a_mosaic_far_from_every_file_blames_none(tmp_path):
     folder = shared(TILES)
     r = fgcloud("preview", folder, "-o", tmp_path / "p.png", "--bounds", "0,0,10,10", tmp=tmp_path)
     assert r.returncode == 2 and "no input's header box meets --bounds 0,0,10,10 (6 files)" in r.stderr
+
+
+def test_evaluate_scores_the_crop_and_takes_a_folder(tmp_path, tiny_weights):
+    from typer.testing import CliRunner
+
+    from fgcloud.cli.main import app
+
+    folder = shared(TILES)
+    res = CliRunner().invoke(app, ["evaluate", str(folder), "--weights", str(tiny_weights), "--json", "--source",
+                                   "ign", "--bounds", "770510,6277510,770530,6277530"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    want = len(inside(folder / "test_data_77050_627755_LA93_IGN69.laz", box_of("770510,6277510,770530,6277530")))
+    assert len(doc["files"]) == 1 and doc["files"][0]["points"] <= want and doc["points"] > want // 2

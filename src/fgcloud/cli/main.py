@@ -955,7 +955,7 @@ def train(
 @app.command()
 @cli_errors
 def evaluate(
-    files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ files.")],
+    files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ/PLY files, folders or quoted globs.")],
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model file (default: the shipped weights).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
@@ -967,12 +967,15 @@ def evaluate(
         "--protocol", help="Score as a benchmark does (files from fgcloud convert; docs/datasets.md): its classes "
         "and metrics, e.g. semantickitti: mIoU over the 19 classes, 0 ignored.")] = None,
     tile_points: TilePoints = 500_000,
+    bounds: BoundsOpt = None,
+    polygon: PolygonOpt = None,
 ) -> None:
     """OA, mIoU, per-class IoU and the confusion matrix against the files' own classes, pooled and per file.
 
     \b
     fgcloud evaluate val/*.laz --weights runs/x/final.pt --json --plot confusion.png
     fgcloud evaluate ahn.laz --source ahn       # AHN codes: 1 is not a class, 26 is bridge
+    fgcloud evaluate 'val/*.laz' --bounds 652000,6862000,652500,6862500   # a quoted glob, a crop
     fgcloud evaluate data/semantickitti/sequences/08/*.laz --weights runs/semantickitti/final.pt --protocol semantickitti
     """
     from fgcloud.evaluation import protocols
@@ -982,6 +985,8 @@ def evaluate(
     from fgcloud.models.pretrained import resolve_weights
     from fgcloud.models.weights import load_model
 
+    crop = parse_crop(bounds, polygon)
+    files = expand_inputs(files)  # folders and quoted globs, as every command takes them
     proto = protocols.protocol(protocol.value) if protocol else None
     if proto and source not in (None, proto.dataset):
         raise OptionError(f"--source {source}: --protocol {proto.name} reads the files' {proto.dataset} codes")
@@ -991,7 +996,9 @@ def evaluate(
     class_map.for_source(source)  # refuse an unknown source before any work
     if proto:
         protocols.check_classes(proto, class_map.names)
-    with open_clouds(files) as clouds:
+    with open_clouds(files, crop=crop, skip_outside=len(files) > 1) as clouds:
+        if crop is not None:
+            clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
                               device=dev, ground=(state.get("inputs") or {}).get("ground"))
         if res["points"]:
