@@ -2,8 +2,8 @@
 
 The histogram grid depends only on the inputs' header bounds (never on the tile size), and every
 point falls in exactly one grid cell (points outside the declared bounds are clamped into the
-edge cells). Tiles are unions of whole cells, found by recursive median cuts along the longer side
-of a rectangle until it holds at most ``tile_points`` points. A tile's rectangle is open-ended on
+edge cells). Tiles are unions of whole cells, found by recursive cuts along the longer side of a
+rectangle into a fixed number of parts of about equal counts (``split_tiles``). A tile's rectangle is open-ended on
 the outer sides of the grid, so a clamped point still lies inside its own tile's rectangle: this
 is what makes "the halo holds every point within ``halo`` of the core" true even for files whose
 header bounds are wrong.
@@ -62,41 +62,58 @@ class TileRect:
         return float(xmin), float(xmax), float(ymin), float(ymax)
 
 
+#: tiles aim at this share of ``tile_points`` (their count is fixed first: ceil(N / (share x tile_points))),
+#: so that every file's tiles are about the same size: median cuts made 2^k tiles, T/2 to T points each,
+#: depending on N (10^7 points: tiles of 313k; 10^8: 390k), and a model's memory with them
+TARGET_SHARE = 0.8
+
+
 def split_tiles(hist: np.ndarray, tile_points: int) -> list[TileRect]:
     """Cut a (nx, ny) count histogram into rectangles holding at most ``tile_points`` points.
 
-    A single cell holding more than ``tile_points`` points cannot be cut and stays one tile.
-    Empty rectangles are dropped. The order is deterministic (depth-first, low side first).
+    A cloud of at most ``tile_points`` points is one tile; a larger one is cut into
+    k = ceil(N / (TARGET_SHARE x tile_points)) tiles of about equal counts: a rectangle of k parts is cut
+    along its longer side where the running count passes floor(k/2)/k of its points, and each side gets its
+    share of the parts (more where whole cells made a side exceed them). A single cell holding more than
+    ``tile_points`` points cannot be cut and stays one tile. Empty rectangles are dropped. The order is
+    deterministic (depth-first, low side first).
     """
     if tile_points < 1:
         raise ValueError("tile_points must be positive")
     prefix = np.zeros((hist.shape[0] + 1, hist.shape[1] + 1), dtype=np.int64)
     prefix[1:, 1:] = hist.cumsum(0).cumsum(1)
+    target = max(1.0, TARGET_SHARE * tile_points)
 
     def total(r: TileRect) -> int:
         return int(prefix[r.i1, r.j1] - prefix[r.i0, r.j1] - prefix[r.i1, r.j0] + prefix[r.i0, r.j0])
 
+    root = TileRect(0, hist.shape[0], 0, hist.shape[1])
+    n_all = total(root)
     out: list[TileRect] = []
-    stack = [TileRect(0, hist.shape[0], 0, hist.shape[1])]
+    stack = [(root, 1 if n_all <= tile_points else int(np.ceil(n_all / target)))]
     while stack:
-        r = stack.pop()
+        r, k = stack.pop()
         n = total(r)
         if n == 0:
             continue
+        if n > tile_points:  # whole cells made this side larger than its share: more parts
+            k = max(k, int(np.ceil(n / target)), 2)
         w, h = r.i1 - r.i0, r.j1 - r.j0
-        if n <= tile_points or (w == 1 and h == 1):
+        if k <= 1 or (w == 1 and h == 1):
             out.append(r)
             continue
+        k_low = k // 2
+        share = n * k_low / k
         if w >= h and w > 1:
-            # counts per column of the rectangle, cut where the running sum passes half
+            # counts per column of the rectangle, cut where the running sum passes the low side's share
             cols = prefix[r.i0 + 1 : r.i1 + 1, r.j1] - prefix[r.i0 + 1 : r.i1 + 1, r.j0]
             cols = cols - (prefix[r.i0, r.j1] - prefix[r.i0, r.j0])
-            cut = r.i0 + int(np.clip(np.searchsorted(cols, n / 2) + 1, 1, w - 1))
+            cut = r.i0 + int(np.clip(np.searchsorted(cols, share) + 1, 1, w - 1))
             low, high = TileRect(r.i0, cut, r.j0, r.j1), TileRect(cut, r.i1, r.j0, r.j1)
         else:
             rows = prefix[r.i1, r.j0 + 1 : r.j1 + 1] - prefix[r.i0, r.j0 + 1 : r.j1 + 1]
             rows = rows - (prefix[r.i1, r.j0] - prefix[r.i0, r.j0])
-            cut = r.j0 + int(np.clip(np.searchsorted(rows, n / 2) + 1, 1, h - 1))
+            cut = r.j0 + int(np.clip(np.searchsorted(rows, share) + 1, 1, h - 1))
             low, high = TileRect(r.i0, r.i1, r.j0, cut), TileRect(r.i0, r.i1, cut, r.j1)
-        stack.extend([high, low])
+        stack.extend([(high, k - k_low), (low, k_low)])
     return out
