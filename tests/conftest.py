@@ -57,3 +57,15 @@ def tiny_weights(tmp_path_factory):
     path = tmp_path_factory.mktemp("weights") / "tiny.pt"
     save_checkpoint(path, model, DEFAULT_CLASS_MAP, {"note": "random init for tests"})
     return path
+
+
+@pytest.fixture(scope="session")
+def shipped_exports(tmp_path_factory) -> dict:
+    """The shipped weights exported once per test session: {"onnx": path, "torchscript": path} (about 20 s)."""
+    pytest.importorskip("onnxruntime", reason="onnxruntime is the [onnx] extra")
+    from fgcloud.inference.backends import export_model
+    from fgcloud.models.pretrained import resolve_weights
+
+    folder = tmp_path_factory.mktemp("export")
+    return {fmt: Path(export_model(resolve_weights(None), fmt, str(folder / f"fgnet.{ext}"))["file"])
+            for fmt, ext in (("onnx", "onnx"), ("torchscript", "ts"))}

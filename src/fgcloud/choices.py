@@ -48,6 +48,21 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+class Backend(str, Enum):
+    """Where the network runs (``fgcloud.inference.backends``)."""
+
+    auto = "auto"
+    torch = "torch"
+    onnx = "onnx"
+
+
+class ExportFormat(str, Enum):
+    """``fgcloud export`` formats."""
+
+    onnx = "onnx"
+    torchscript = "torchscript"
+
+
 class CatalogMode(str, Enum):
     """Several inputs: one output each with neighbours as context, or one merged output."""
 

@@ -54,13 +54,15 @@ def test_layer_shapes():
     assert GlobalAttention(c)(feat).shape == (n, c)
 
 
-def test_closed_form_gcm_equals_the_literal_computation():
-    """The factorised GCM's reductions in closed form give the numbers of materialising F2."""
+@pytest.mark.parametrize("use_pfm", [True, False])
+def test_closed_form_gcm_equals_the_literal_computation(use_pfm):
+    """The factorised GCM's reductions in closed form give the numbers of materialising F2, with and
+    without the PFM branch (without it, the closed form once added a raw-neighbour block as well: a crash)."""
     torch.manual_seed(0)
     n, k, c = 400, 8, 6
     xyz, feat = torch.rand(n, 3), torch.randn(n, c)
     nbr = torch.randint(0, n, (n, k))
-    conv = FGConv(c, 12, ConvSpec(k=k, kernel_points=5)).eval()
+    conv = FGConv(c, 12, ConvSpec(k=k, kernel_points=5, use_pfm=use_pfm)).eval()
     with torch.no_grad():  # non-trivial deformations and biases
         for prm in conv.parameters():
             prm.add_(0.3 * torch.randn_like(prm))

@@ -68,7 +68,7 @@ def _device_name(device: str) -> str:
 
 def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES, *, weights: str | None = None,
         device: str = "auto", threads: int = 0, tile_points: int = 500_000, peer: bool = True,
-        repeat: int = 1, compile: str = "auto") -> dict:
+        repeat: int = 1, compile: str = "auto", backend: str = "auto") -> dict:
     import torch
 
     from fgcloud.bench.replicate import replicate
@@ -86,9 +86,10 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
         cloud = open_cloud(src)
         n = cloud.point_count
         run_cfg = SegmentRun(weights=weights, device=device, threads=threads, tile_points=tile_points, force=True,
-                             compile=compile)
+                             compile=compile, backend=backend)
         predictor, wpath, dev, _ = load_predictor(run_cfg)
-        out: dict = {"points": n, "device": dev, "device_name": _device_name(dev), "threads": torch.get_num_threads(),
+        out: dict = {"points": n, "device": dev, "device_name": _device_name(dev), "backend": predictor.backend,
+                     "threads": torch.get_num_threads(),
                      "tile_points": tile_points, "weights": wpath, "input": [str(p) for p in inputs],
                      "replicated": bool(points), "seconds": {}, "runs": {}}
 
@@ -129,7 +130,7 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
 
             timed("prepare", prep)
             if "network" in stages:
-                out["compiled"] = wants_compile(run_cfg, dev, n)
+                out["compiled"] = wants_compile(run_cfg, dev, n, predictor.backend)
                 t = time.perf_counter()
                 if out["compiled"]:
                     compile_first_levels(predictor.model)

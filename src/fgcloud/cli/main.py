@@ -21,7 +21,7 @@ import typer
 import typer.core
 
 from fgcloud import __version__
-from fgcloud.choices import Action, CatalogMode, Device, Method, Statistic, VoxelMode, WriteMode
+from fgcloud.choices import Action, Backend, CatalogMode, Device, ExportFormat, Method, Statistic, VoxelMode, WriteMode
 from fgcloud.cli.convert import convert_cmd
 from fgcloud.cli.progress import say, stage_progress
 from fgcloud.errors import FgcloudError, InputError, OptionError
@@ -54,6 +54,8 @@ Force = Annotated[bool, typer.Option("--force", help="Overwrite an existing outp
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 Jobs = Annotated[int, typer.Option("--jobs", "-j", help="Worker processes over tiles (-1: one per core).")]
 TilePoints = Annotated[int, typer.Option("--tile-points", help="Maximum core points per tile.")]
+BackendOpt = Annotated[Backend, typer.Option("--backend", help="Where the network runs: torch, onnx (onnxruntime; "
+                                             "pip install 'fgcloud[onnx]'), auto (onnx for an .onnx --weights, else torch).")]
 TmpDir = Annotated[Optional[str], typer.Option("--tmp-dir", help="Folder for spill files (default: system temp).")]
 ReportOpt = Annotated[Optional[Path], typer.Option("--report", help="Write a JSON report (config, counts, timings).")]
 BoundsOpt = Annotated[Optional[str], typer.Option(
@@ -734,6 +736,7 @@ def benchmark(
     tile_points: TilePoints = 500_000,
     compile_: Annotated[str, typer.Option("--compile", help="As for segment: auto, on, off (compile time reported "
                                           "apart as warmup_s, outside the network figure).")] = "auto",
+    backend: BackendOpt = Backend.auto,
 ) -> None:
     """Time a stage on real data, beside a peer in the same run: seconds per 10^5 points per stage of
     segmentation; --stage filter / sample: seconds per 10^6 points and ratios to Open3D.
@@ -754,7 +757,8 @@ def benchmark(
                 raise OptionError(f"--input {p}: no such file")
         stages = pipeline.STAGES if stage is BenchStage.all else (stage.value,)
         result = pipeline.run(paths, points[0] if points else None, stages, weights=weights, device=device.value,
-                              threads=threads, tile_points=tile_points, peer=peer, repeat=repeat, compile=compile_)
+                              threads=threads, tile_points=tile_points, peer=peer, repeat=repeat, compile=compile_,
+                              backend=backend.value)
         if as_json:
             sys.stdout.write(strict_json(result))
         else:
@@ -808,6 +812,7 @@ def segment(
         "~2x faster network on the CPU after a 10-40 s compile.")] = "auto",
     dim_prefix: Annotated[str, typer.Option("--dim-prefix", help="Prefix for the added dimensions' names "
                                             "(pred_class, confidence, prob_*), when the input already has them.")] = "",
+    backend: BackendOpt = Backend.auto,
     tile_points: TilePoints = 500_000,
     catalog: CatalogOpt = None,
     resume: ResumeOpt = False,
@@ -855,7 +860,7 @@ def segment(
     n = max(rep.points, 1)
     if not quiet:
         t = rep.timings
-        say(f"fgcloud segment: {rep.points} points in {rep.tiles} tiles on {rep.device}: "
+        say(f"fgcloud segment: {rep.points} points in {rep.tiles} tiles on {rep.device} ({rep.backend}): "
             f"{t['total']:.1f} s ({t['total'] / n * 1e5:.3f} s per 1e5 points; network {t['network'] / n * 1e5:.3f})")
 
 
@@ -952,6 +957,38 @@ def train(
     run_train(cfg, init=init, resume=resume, force=force, device=resolve_device(device.value), log=say)
 
 
+@app.command(name="export")
+@cli_errors
+def export_cmd(
+    output: Annotated[str, typer.Option("--output", "-o", metavar="MODEL", help="The exported file: *.onnx (onnx), "
+                                        "*.pt or *.ts (torchscript).")],
+    format_: Annotated[ExportFormat, typer.Option("--format", help="onnx (onnxruntime, C++, GPU servers) or "
+                                                  "torchscript (torch.jit.load, libtorch).")] = ExportFormat.onnx,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint or a shipped model's name "
+                                                   "(default: fgnet-v0-ign).")] = None,
+    force: Force = False,
+    quiet: Quiet = False,
+) -> None:
+    """Export the network for other runtimes: one prepared tile of any size in, per-point logits out.
+
+    The file's metadata holds the class map, feature set, model config and fgcloud version
+    (docs/export.md has the inputs, and how to prepare them without fgcloud's model code).
+
+    \b
+    fgcloud export -o fgnet.onnx                         # the shipped weights, for onnxruntime
+    fgcloud segment city.laz -o labels.laz --weights fgnet.onnx
+    fgcloud export --format torchscript -w runs/x/final.pt -o fgnet.ts
+    """
+    from fgcloud.inference.backends import export_model
+    from fgcloud.models.pretrained import resolve_weights
+
+    done = export_model(resolve_weights(weights), format_.value, output, force)
+    if not quiet:
+        meta = done["metadata"]
+        say(f"fgcloud export: {meta['weights']} -> {done['file']} ({done['format']}, {done['bytes'] / 1e6:.1f} MB, "
+            f"{done['seconds']:.1f} s; classes {', '.join(meta['class_map']['names'])})")
+
+
 @app.command()
 @cli_errors
 def evaluate(
@@ -969,6 +1006,7 @@ def evaluate(
     tile_points: TilePoints = 500_000,
     bounds: BoundsOpt = None,
     polygon: PolygonOpt = None,
+    backend: BackendOpt = Backend.auto,
 ) -> None:
     """OA, mIoU, per-class IoU and the confusion matrix against the files' own classes, pooled and per file.
 
@@ -980,10 +1018,10 @@ def evaluate(
     """
     from fgcloud.evaluation import protocols
     from fgcloud.evaluation.metrics import evaluate_clouds
+    from fgcloud.inference.backends import load_network
     from fgcloud.inference.predict import resolve_device
     from fgcloud.io import open_clouds
     from fgcloud.models.pretrained import resolve_weights
-    from fgcloud.models.weights import load_model
 
     crop = parse_crop(bounds, polygon)
     files = expand_inputs(files)  # folders and quoted globs, as every command takes them
@@ -992,7 +1030,7 @@ def evaluate(
         raise OptionError(f"--source {source}: --protocol {proto.name} reads the files' {proto.dataset} codes")
     source = proto.dataset if proto else source or "asprs"
     dev = resolve_device(device.value)
-    model, class_map, state = load_model(resolve_weights(weights), dev)
+    model, class_map, state = load_network(resolve_weights(weights), dev, backend.value)
     class_map.for_source(source)  # refuse an unknown source before any work
     if proto:
         protocols.check_classes(proto, class_map.names)

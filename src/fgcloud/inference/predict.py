@@ -70,6 +70,11 @@ class Predictor:
         return time.perf_counter() - t
 
     @property
+    def backend(self) -> str:
+        """``torch`` (an FGNet) or ``onnx`` (an ``inference.backends.OnnxNetwork``)."""
+        return getattr(self.model, "backend", "torch")
+
+    @property
     def needs_dtm(self) -> bool:
         from fgcloud.models.inputs import DTM_FEATURE_SETS
 
@@ -98,6 +103,10 @@ class Predictor:
         if prepared.n_points == 0:
             return np.zeros((0, self.model.cfg.num_classes), dtype=np.float32)
         t = time.perf_counter()
+        if self.backend == "onnx":
+            probs = _softmax(self.model.logits(prepared)[:n_core])
+            self.timings["network"] += time.perf_counter() - t
+            return probs
         batch = to_tensors(prepared, self.device)
         with torch.inference_mode():
             probs = torch.softmax(self._logits(batch)[:n_core].float(), dim=1).cpu().numpy()
@@ -129,7 +138,7 @@ class Predictor:
 
         live = [i for i, (p, _) in enumerate(items) if p.n_points > 0]
         out = [np.zeros((0, self.model.cfg.num_classes), dtype=np.float32) for _ in items]
-        if len(live) <= 1:
+        if len(live) <= 1 or self.backend != "torch":  # an exported graph takes one tile
             return [self.run(p, n) for p, n in items]
         t = time.perf_counter()
         merged = merge_tiles([items[i][0] for i in live])
@@ -142,6 +151,12 @@ class Predictor:
                 out[i] = torch.softmax(rows.float(), dim=1).cpu().numpy()
         self.timings["network"] += time.perf_counter() - t
         return out
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    """Row softmax in float32 (what ``torch.softmax`` gives the torch backend). (N, C)."""
+    z = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return (z / z.sum(axis=1, keepdims=True)).astype(np.float32, copy=False)
 
 
 #: ``--compile auto`` compiles on the CPU from this many points on (compiling costs 10-40 s once)

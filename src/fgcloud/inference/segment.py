@@ -22,6 +22,7 @@ import numpy as np
 
 from fgcloud.choices import WriteMode, values
 from fgcloud.errors import OptionError, OutputError
+from fgcloud.inference.backends import BACKENDS
 from fgcloud.inference.predict import (
     COMPILE_AUTO_POINTS,
     Predictor,
@@ -58,6 +59,7 @@ class SegmentRun:
     prefetch: int = 2
     batch_points: int = -1  # -1: default_batch_points(device)
     compile: str = "auto"  # auto | on | off: torch.compile the first FG-Convs (predict.compile_first_levels)
+    backend: str = "auto"  # auto | torch | onnx (inference.backends)
     force: bool = False
     tmp_dir: str | None = None
     seed: int = 0
@@ -73,6 +75,8 @@ class SegmentRun:
             raise OptionError(f"--min-confidence must be in [0, 1] (got {self.min_confidence})")
         if self.halo < 0:
             raise OptionError(f"--halo must be >= 0 metres (got {self.halo})")
+        if self.backend not in BACKENDS:
+            raise OptionError(f"--backend must be {', '.join(BACKENDS)} (got {self.backend!r})")
 
 
 @dataclass
@@ -80,6 +84,7 @@ class SegmentReport:
     points: int = 0
     tiles: int = 0
     device: str = "cpu"
+    backend: str = "torch"
     threads: int = 0
     weights: str = ""
     class_counts: dict = field(default_factory=dict)
@@ -95,7 +100,8 @@ class SegmentReport:
 
     def stage_dict(self) -> dict:
         n = max(self.points, 1)
-        return {"points": self.points, "tiles": self.tiles, "device": self.device, "threads": self.threads,
+        return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
+                "threads": self.threads,
                 "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "timings_s": self.timings,
@@ -104,7 +110,8 @@ class SegmentReport:
     def to_dict(self) -> dict:
         """The JSON report (``--report``)."""
         n = max(self.points, 1)
-        return {"points": self.points, "tiles": self.tiles, "device": self.device, "threads": self.threads,
+        return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
+                "threads": self.threads,
                 "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "warnings": self.warnings, "domain": self.domain,
@@ -113,21 +120,23 @@ class SegmentReport:
                 "inputs": self.inputs, "outputs": self.outputs}
 
 
-def wants_compile(run: SegmentRun, device: str, n_points: int) -> bool:
-    """``on``; or ``auto`` on the CPU for files of at least COMPILE_AUTO_POINTS points."""
+def wants_compile(run: SegmentRun, device: str, n_points: int, backend: str = "torch") -> bool:
+    """``on``; or ``auto`` on the CPU for files of at least COMPILE_AUTO_POINTS points (torch backend only)."""
+    if backend != "torch":
+        return False
     return run.compile == "on" or (run.compile == "auto" and device == "cpu" and n_points >= COMPILE_AUTO_POINTS)
 
 
 def load_predictor(run: SegmentRun):
     import torch
 
-    from fgcloud.models.weights import load_model
+    from fgcloud.inference.backends import load_network
 
     device = resolve_device(run.device)
     if run.threads:
         torch.set_num_threads(run.threads)
     weights = resolve_weights(run.weights)
-    model, class_map, state = load_model(weights, device)
+    model, class_map, state = load_network(weights, device, run.backend, run.threads)
     batch = run.batch_points if run.batch_points >= 0 else default_batch_points(device)
     inputs = state.get("inputs") or {}
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {})
@@ -181,13 +190,14 @@ class SegmentStage(Stage):
 
         predictor, tiled = self.predictor, ctx.tiled
         self.rep.device, self.rep.threads, self.rep.weights = predictor.device, torch.get_num_threads(), self.weights
+        self.rep.backend = predictor.backend
         self.timings["ground"] = predictor.attach(tiled, ctx.progress)
         self.rep.domain, reasons = domain_check(tiled, self.domain)
         if reasons:
             names = ", ".join(c.name for c in tiled.clouds)
             tiled.clouds[0].warnings.append(f"{names}: outside the model's training data: {'; '.join(reasons)}; "
                                             "labels may be poor (fine-tune on a few labelled tiles: fgcloud train --init)")
-        if wants_compile(self.run_opts, predictor.device, tiled.n_points):
+        if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend):
             t = time.perf_counter()
             compile_first_levels(predictor.model)
             self.timings["compile"] = time.perf_counter() - t  # lazy: the first tile pays the rest

@@ -24,8 +24,12 @@ INFERENCE_ROWS = 1 << 16
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x (N, C), idx (M, K) int64 -> (M, K, C)."""
-    return x[idx]
+    """x (N, C), idx (M, K) int64 -> (M, K, C).
+
+    ``index_select`` on the flat index: half the time of ``x[idx]`` with a 2-D index on the CPU
+    (5x10^5 x 16 rows of 4 floats: 96 ms vs 187 ms), same values.
+    """
+    return x.index_select(0, idx.reshape(-1)).view(*idx.shape, x.shape[-1])
 
 
 class PointBatchNorm(nn.BatchNorm1d):
@@ -147,11 +151,15 @@ class FGConv(nn.Module):
               rows: slice):
         """The FG-Conv of the centre points ``rows`` (their neighbour lists ``nbr``) over all the level's points."""
         spec = self.spec
-        if isinstance(radius, torch.Tensor):  # one radius per point: several tiles in one batch
+        if isinstance(radius, torch.Tensor) and radius.ndim:  # one radius per point: several tiles in one batch
             radius = radius[rows, None, None]
         feat = feat_all[rows]
-        rel = (gather(xyz, nbr) - xyz[rows, None, :]) / radius  # (N, K, 3), translation invariant
-        pk = torch.cat([rel, gather(feat_all, nbr)], dim=-1)  # P_k, (N, K, p = 3+C)
+        c = feat_all.shape[-1]
+        sq_all = (feat_all * feat_all).sum(-1, keepdim=True)  # (N, 1)
+        # one gather of [xyz, f, |f|^2] instead of three
+        nb = gather(torch.cat([xyz, feat_all, sq_all], dim=-1), nbr)  # (N, K, 3 + C + 1)
+        rel = (nb[..., :3] - xyz[rows, None, :]) / radius  # (N, K, 3), translation invariant
+        pk = torch.cat([rel, nb[..., 3 : 3 + c]], dim=-1)  # P_k, (N, K, p = 3+C)
         # F^i = [z * P_k, P_k, F2_k] (PFM then GCM) is never materialised: every use of it below
         # (the mean over K, the attention scores, the attention-weighted sum) is linear in its
         # blocks, so each block is reduced on its own. Same numbers, a third of the memory traffic.
@@ -162,10 +170,9 @@ class FGConv(nn.Module):
             # part is 0, so P_k . p_i = f_k . f_i and |P_k|^2 = |rel_k|^2 + |f_k|^2 (per-point norms
             # gathered): the same value as F.cosine_similarity(pk, p_i, eps=1e-6), without (N, K, p) temporaries
             eps = 1e-6
-            sq_all = (feat_all * feat_all).sum(-1)  # (N,)
-            sq = sq_all[rows]
+            sq = sq_all[rows, 0]
             dot = torch.bmm(pk[..., 3:], feat.unsqueeze(-1)).squeeze(-1)  # (N, K)
-            norm_k = ((rel * rel).sum(-1) + sq_all[nbr]).sqrt().clamp_min(eps)
+            norm_k = ((rel * rel).sum(-1) + nb[..., -1]).sqrt().clamp_min(eps)
             g = dot / (norm_k * sq.sqrt().clamp_min(eps)[:, None])
             z = torch.softmax(self.w1(g), dim=-1)  # Eq. 4, (N, K)
             blocks += [(pk, z), (pk, None)]  # F1 = [P', P] with P' = z * P_k
@@ -173,7 +180,7 @@ class FGConv(nn.Module):
         if spec.use_gcm:
             base = self.kernel[None]  # (1, Ns, 3)
             kernel = base + self.offset(feat).view(-1, base.shape[1], 3) if self.offset is not None else base
-            k_exp = kernel.expand(len(rel), -1, -1)
+            k_exp = kernel.expand(rel.shape[0], -1, -1)
             # squared distances neighbour <-> kernel point, (N, K, Ns), via |a|^2 + |b|^2 - 2ab
             d2 = ((rel * rel).sum(-1, keepdim=True) + (k_exp * k_exp).sum(-1)[:, None, :]
                   - 2 * torch.bmm(rel, k_exp.transpose(1, 2))).clamp_min(0)
@@ -188,7 +195,7 @@ class FGConv(nn.Module):
                 # (C_k, P_k), so every reduction over k below has a closed form on the (N, Ns, p)
                 # moments sum_k beta_k C_k P_k^T: F2 itself, the largest tensor of the layer, is never built.
                 f2_sum = functools.partial(self._f2_weighted_sum, corr, pk)
-        if not blocks:
+        if not blocks and f2_sum is None:  # both branches ablated
             blocks = [(pk, None)]
         # f^h = mean_k F^i_k (the paper sums; the mean keeps scales independent of K)
         parts = [_wsum(b, w, None) / b.shape[1] for b, w in blocks]
@@ -199,7 +206,7 @@ class FGConv(nn.Module):
             weights = self.w2.weight[0]  # (f_int,)
             scores, start = 0, 0
             for b, w in blocks:
-                part = b @ weights[start : start + b.shape[-1]]  # (N, K)
+                part = _dot(b, weights[start : start + b.shape[-1]])  # (N, K)
                 scores = scores + (part * w if w is not None else part)
                 start += b.shape[-1]
             if f2_sum is not None:
@@ -236,7 +243,13 @@ class FGConv(nn.Module):
         b_mat = self.w_ker.weight.t()  # (p, c_mid)
         q = (a_mat * w) @ b_mat.t()  # (Ns, p)
         u = b_mat @ (self.kernel_gain.bias * w)  # (p,)
-        return ((corr @ q) * pk).sum(-1) + pk @ u
+        return ((corr @ q) * pk).sum(-1) + _dot(pk, u)
+
+
+def _dot(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x (..., c) . w (c,) -> (...): as a (rows, c) x (c, 1) product. A 1-D right operand becomes a
+    batched matrix-vector product in ONNX Runtime, 30x slower on a 5x10^5 x 16-row tile (2.9 s vs 0.1 s)."""
+    return (x @ w.unsqueeze(-1)).squeeze(-1)
 
 
 def _wsum(block: torch.Tensor, w: torch.Tensor | None, alpha: torch.Tensor | None) -> torch.Tensor:

@@ -1,0 +1,218 @@
+"""Where the network runs: ``torch`` (the model code, eager or ``torch.compile``d) or ``onnx``
+(an exported graph on onnxruntime: the CPU execution provider, or CUDA when onnxruntime has it
+and a GPU is visible).
+
+``load_network`` reads ``--weights`` (a checkpoint, a shipped model's name, or an ``.onnx`` file
+written by ``fgcloud export``) and returns what ``Predictor`` runs: an ``FGNet`` or an
+``OnnxNetwork``, with the class map and the stored inputs (SMRF parameters, training domain).
+A checkpoint on ``--backend onnx`` is exported in memory first (about 20 s here, said on stderr);
+``fgcloud export`` once and ``--weights MODEL.onnx`` skips that.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fgcloud.classes import ClassMap
+from fgcloud.errors import InputError, OptionError, OutputError
+
+BACKENDS = ("auto", "torch", "onnx")
+#: ONNX files are parsed before onnxruntime sees them: more than this is not an fgcloud export
+MAX_ONNX_BYTES = 512 << 20
+
+
+def onnxruntime():
+    """The onnxruntime module, or a one-line error naming the extra that installs it."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise OptionError("--backend onnx needs onnxruntime: pip install 'fgcloud[onnx]'") from None
+    return ort
+
+
+def is_onnx(weights: str) -> bool:
+    return str(weights).lower().endswith(".onnx")
+
+
+class OnnxNetwork:
+    """An exported FG-Net on an onnxruntime session: ``logits(prepared)`` -> (N0, C) float32.
+
+    ``cfg`` is the stored model config (what ``Predictor`` reads: stages, k, ratio, feature set, classes).
+    """
+
+    backend = "onnx"
+
+    def __init__(self, session, meta: dict, source: str) -> None:
+        from fgcloud.models.fgnet import FGNetConfig
+
+        self.session = session
+        self.meta = meta
+        self.source = source
+        try:
+            self.cfg = FGNetConfig.from_dict(meta["config"])
+        except Exception as exc:
+            raise InputError(f"{source}: the stored model config is not valid ({str(exc)[:200]})") from None
+        self.providers = session.get_providers()
+
+    def logits(self, prepared) -> np.ndarray:
+        from fgcloud.models.export import flat_inputs
+
+        return self.session.run(["logits"], flat_inputs(prepared, self.cfg.stages))[0]
+
+    def eval(self) -> OnnxNetwork:
+        return self
+
+
+def read_onnx(path: str | Path) -> tuple[bytes, dict]:
+    """An fgcloud ONNX export's bytes and stored metadata; one-line errors for anything else.
+
+    Refused: a file that is not ONNX, one without fgcloud's metadata, and one whose tensors live in
+    external files (an exported model holds its weights inside; external data could point anywhere).
+    """
+    import onnx
+
+    from fgcloud.models.export import EXPORT_FORMAT, META_KEY
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{path}: no such weights file")
+    if not p.is_file():
+        raise InputError(f"{path}: not a regular file")
+    if p.stat().st_size > MAX_ONNX_BYTES:
+        raise InputError(f"{path}: {p.stat().st_size} bytes: too large for an fgcloud ONNX export")
+    data = p.read_bytes()
+    try:
+        proto = onnx.load_model_from_string(data)
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable ONNX file ({type(exc).__name__})") from None
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
+        raise InputError(f"{path}: refused: its tensors are stored in external files (fgcloud exports hold their "
+                         "weights inside the .onnx)")
+    props = {m.key: m.value for m in proto.metadata_props}
+    try:
+        meta = json.loads(props[META_KEY])
+    except (KeyError, ValueError):
+        raise InputError(f"{path}: not an fgcloud export (no {META_KEY!r} metadata; write one with "
+                         "fgcloud export)") from None
+    if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise InputError(f"{path}: not an fgcloud export (format {found!r}, expected {EXPORT_FORMAT!r})")
+    for key, kind in (("config", dict), ("class_map", dict), ("inputs", dict)):
+        if not isinstance(meta.get(key), kind):
+            raise InputError(f"{path}: not an fgcloud export (no {key!r} table in its metadata)")
+    return data, meta
+
+
+def onnx_session(model: bytes, device: str, threads: int = 0, source: str = "model"):
+    """An onnxruntime session on ``device`` (cuda: the CUDA execution provider, which must be installed)."""
+    ort = onnxruntime()
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # onnxruntime's warnings are not the user's business
+    if threads:
+        options.intra_op_num_threads = threads
+    providers = ["CPUExecutionProvider"]
+    if device == "cuda":
+        if "CUDAExecutionProvider" not in ort.get_available_providers():
+            raise OptionError("--backend onnx --device cuda: this onnxruntime has no CUDA execution provider "
+                              "(pip install onnxruntime-gpu, or use --device cpu)")
+        providers.insert(0, "CUDAExecutionProvider")
+    try:
+        return ort.InferenceSession(model, options, providers=providers)
+    except Exception as exc:
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{source}: onnxruntime cannot load it ({message[:200]})") from None
+
+
+def resolve_backend(backend: str, weights: str) -> str:
+    """``auto``: onnx for an .onnx file, torch for a checkpoint (measured faster on the CPU: docs/export.md)."""
+    if backend not in BACKENDS:
+        raise OptionError(f"--backend must be {', '.join(BACKENDS)} (got {backend!r})")
+    if is_onnx(weights):
+        if backend == "torch":
+            raise OptionError(f"--weights {weights}: an ONNX file runs on --backend onnx (or auto), not torch")
+        return "onnx"
+    return "torch" if backend == "auto" else backend
+
+
+def load_network(weights: str, device: str, backend: str = "auto", threads: int = 0):
+    """(network, class map, stored state) for ``Predictor``: an ``FGNet`` (torch) or an ``OnnxNetwork``."""
+    from fgcloud.models.weights import load_model
+
+    backend = resolve_backend(backend, weights)
+    if backend == "torch":
+        return load_model(weights, device)
+    if is_onnx(weights):
+        data, meta = read_onnx(weights)
+    else:
+        onnxruntime()  # before a 20 s export
+        from fgcloud.models.export import export_onnx_bytes, metadata
+
+        model, _, state = load_model(weights, "cpu")
+        t = time.perf_counter()
+        print(f"fgcloud: exporting {Path(weights).name} to ONNX for --backend onnx (about 20 s; fgcloud export "
+              "once and pass the .onnx with --weights to skip this)", file=sys.stderr)
+        meta = metadata(model, state, Path(weights).name)
+        data = export_onnx_bytes(model, meta)
+        meta["export_s"] = time.perf_counter() - t
+    network = OnnxNetwork(onnx_session(data, device, threads, str(weights)), meta, str(weights))
+    try:
+        class_map = ClassMap.from_dict(meta["class_map"])
+    except Exception as exc:
+        raise InputError(f"{weights}: the stored class map is not valid ({str(exc)[:200]})") from None
+    if len(class_map.names) != network.cfg.num_classes:
+        raise InputError(f"{weights}: the class map has {len(class_map.names)} classes, the model "
+                         f"{network.cfg.num_classes}")
+    return network, class_map, meta
+
+
+#: ``fgcloud export`` output suffixes per format
+EXPORT_SUFFIXES = {"onnx": (".onnx",), "torchscript": (".pt", ".ts", ".torchscript")}
+
+
+def export_model(weights: str, fmt: str, dest: str, force: bool = False) -> dict:
+    """Write the checkpoint ``weights`` as ``fmt`` (onnx | torchscript) to ``dest``, atomically.
+
+    Returns what was written (format, file, bytes, seconds, metadata). The graph is
+    ``fgcloud.models.export.TileNetwork``: one prepared tile of any size -> per-point logits.
+    """
+    import os
+    import tempfile
+
+    from fgcloud.io.writer import _umask, check_target
+    from fgcloud.models.export import export_onnx_bytes, export_torchscript_bytes, metadata
+    from fgcloud.models.weights import load_model
+
+    if fmt not in EXPORT_SUFFIXES:
+        raise OptionError(f"--format must be {' or '.join(EXPORT_SUFFIXES)} (got {fmt!r})")
+    if dest == "-":
+        raise OptionError("-o -: an export is a binary model file; give a file name")
+    if not str(dest).lower().endswith(EXPORT_SUFFIXES[fmt]):
+        raise OptionError(f"-o {dest}: a {fmt} export is named *{' or *'.join(EXPORT_SUFFIXES[fmt])}")
+    if is_onnx(weights):
+        raise OptionError(f"--weights {weights}: already an ONNX export; export reads a checkpoint (.pt)")
+    target = Path(dest)
+    if target.exists() and Path(weights).exists() and os.path.samefile(target, weights):
+        raise OutputError(f"-o {dest}: refusing to overwrite the weights it is exported from")
+    check_target(dest, [], force, what="-o")
+    if fmt == "onnx":
+        onnxruntime()  # the extra that brings onnx and onnxscript too
+    model, _, state = load_model(weights, "cpu")
+    meta = metadata(model, state, Path(weights).name)
+    t = time.perf_counter()
+    data = export_onnx_bytes(model, meta) if fmt == "onnx" else export_torchscript_bytes(model, meta)
+    seconds = time.perf_counter() - t
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())  # as any new file, not mkstemp's 0600
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return {"format": fmt, "file": str(target), "bytes": len(data), "seconds": seconds, "metadata": meta}
