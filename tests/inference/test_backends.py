@@ -157,3 +157,6 @@ def test_torchscript_export_through_the_cli(tmp_path):
     torch.jit.load(str(tmp_path / "m.ts"), _extra_files=files)
     assert json.loads(files["fgcloud.json"])["class_map"]["names"][0] == "ground"
     assert (tmp_path / "m.ts").stat().st_mode & 0o044  # readable by others as any new file (umask), not 0600
+    result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "x.laz"), "--weights", str(tmp_path / "m.ts")])
+    _one_line_error(result, "refused: a TorchScript archive")  # it holds code: never loaded by fgcloud
+    assert not (tmp_path / "x.laz").exists()

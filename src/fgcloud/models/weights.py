@@ -90,6 +90,9 @@ def _check_archive(path: Path) -> None:
             infos = z.infolist()
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
         raise InputError(f"{path}: not a readable fgcloud weights file ({exc})") from None
+    if any("/code/__torch__/" in i.filename for i in infos):
+        raise InputError(f"{path}: refused: a TorchScript archive (it holds code); --weights takes fgcloud checkpoints "
+                         "and .onnx exports (torch.jit.load a TorchScript export in your own runtime)")
     if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
         raise InputError(f"{path}: refused: compressed entries in the archive (torch.save stores them uncompressed; "
                          "a compressed entry can inflate without bound)")

@@ -18,9 +18,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-#: FG-Conv rows computed at once at inference (``FGConv.forward``): 2^16 rows of a first level (K = 16) hold
-#: about 150 MB of temporaries instead of 1.3 GB for a whole 5x10^5-point tile
-INFERENCE_ROWS = 1 << 16
+#: FG-Conv rows computed at once at inference (``FGConv.forward``). 2^14 rows of a first level (K = 16) hold
+#: about 40 MB of temporaries (1.3 GB for a whole 5x10^5-point tile). Each temporary then stays under glibc's
+#: 32 MB mmap threshold and is reused from the heap instead of being mapped and page-faulted afresh: the eager
+#: forward of a 3.3x10^5-point tile took 1.50-1.80 s with 2^14 rows vs 2.07-2.43 s with 2^16 (peak RSS 944-997 vs
+#: 1,271-1,310 MB; 2^12, 2^13 and 2^15 were in between; median of 3, two alternating rounds)
+INFERENCE_ROWS = 1 << 14
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
