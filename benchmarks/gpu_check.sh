@@ -5,7 +5,7 @@
 # joblib, numpy, scipy; nothing can be downloaded there):
 #   pip download -q --no-deps --only-binary :all: --python-version 3.12 \
 #       --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux_2_28_x86_64 \
-#       -d .wheels laspy lazrs pyproj plyfile pykdtree fpsample onnxruntime-gpu onnx protobuf flatbuffers ml_dtypes
+#       -d .wheels laspy lazrs pyproj plyfile pykdtree fpsample onnx protobuf
 #   and export the shipped model here (torch.onnx needs onnxscript, which the image lacks):
 #   fgcloud export -o .wheels/fgnet.onnx
 # Then one device `run` with carry [".wheels"] and command `bash benchmarks/gpu_check.sh` (timeout ~540 s).
@@ -14,8 +14,8 @@ set -euo pipefail
 out=${OUT:-benchmarks/results/gpu}
 mkdir -p "$out"
 python3 -m pip install -q --no-index --find-links .wheels laspy lazrs pyproj plyfile pykdtree fpsample
-python3 -m pip install -q --no-deps --no-index --find-links .wheels onnxruntime-gpu onnx protobuf flatbuffers ml_dtypes \
-    || echo "no onnxruntime-gpu wheels in .wheels"
+# onnxruntime-gpu (~250 MB) is over the 64 MiB carry limit: the CUDA provider is timed only where the image has it
+python3 -m pip install -q --no-deps --no-index --find-links .wheels onnx protobuf || echo "no onnx wheels in .wheels"
 python3 -m pip install -q --no-deps --no-build-isolation -e .
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.csv" || true
 python3 -c "import torch; print(torch.__version__, torch.cuda.get_device_name(0))" | tee "$out/torch.txt"
@@ -25,7 +25,7 @@ timeout 150 fgcloud benchmark --stage network --points 1000000 --repeat 5 --devi
 timeout 200 fgcloud benchmark --points 2000000 --repeat 3 --device cuda --compile off --json \
     > "$out/pipeline_2e6.json" 2> "$out/pipeline_2e6.err" || true
 # issue #17: the onnxruntime CUDA execution provider on the same points (target: network <= 0.01 s per 1e5)
-if [ -f .wheels/fgnet.onnx ]; then
+if [ -f .wheels/fgnet.onnx ] && python3 -c "import onnxruntime as o, sys; sys.exit('CUDAExecutionProvider' not in o.get_available_providers())"; then
   timeout 120 fgcloud benchmark --stage network --points 1000000 --repeat 5 --device cuda --weights .wheels/fgnet.onnx \
       --json > "$out/network_onnx_1e6.json" 2> "$out/network_onnx_1e6.err" || true
 fi
