@@ -66,9 +66,15 @@ def exported(shipped_exports):
     return shipped_exports
 
 
-def test_tile_network_equals_eager_forward_on_a_real_tile(shipped, tiles):
+@pytest.mark.parametrize("row_blocks", [False, True])
+def test_tile_network_equals_eager_forward_on_a_real_tile(shipped, tiles, row_blocks, monkeypatch):
+    """All rows at once (TorchScript) and row blocks in a scan (ONNX), with blocks small enough that the
+    60,653-point tile spans several and ends in a padded one."""
+    import fgcloud.nn.layers
+
+    monkeypatch.setattr(fgcloud.nn.layers, "INFERENCE_ROWS", 4096)
     model, _ = shipped
-    net = TileNetwork(model)
+    net = TileNetwork(model, row_blocks=row_blocks)
     for prepared in tiles:
         want = eager_logits(model, prepared)
         with torch.inference_mode():
