@@ -160,3 +160,86 @@ def test_torchscript_export_through_the_cli(tmp_path):
     result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "x.laz"), "--weights", str(tmp_path / "m.ts")])
     _one_line_error(result, "refused: a TorchScript archive")  # it holds code: never loaded by fgcloud
     assert not (tmp_path / "x.laz").exists()
+
+
+def fake_export(path: Path, meta: dict, nodes: list, names: list[str] | None = None) -> Path:
+    """A graph with an fgcloud export's metadata and inputs whose nodes turn ``features`` into ``logits``."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    names = names or meta["input_names"]
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT if i < 2 or n.startswith("xyz") else TensorProto.INT64,
+                                            None) for i, n in enumerate(names)]
+    graph = helper.make_graph(nodes, "g", inputs, [helper.make_tensor_value_info("logits", TensorProto.FLOAT, None)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.metadata_props.add(key="fgcloud", value=json.dumps(meta))
+    onnx.save_model(model, path)
+    return path
+
+
+def test_graphs_that_return_the_wrong_thing_are_one_line_errors(shipped_exports, tmp_path):
+    """An .onnx with fgcloud's metadata but another graph: renamed inputs, one row of logits for every point,
+    NaN logits, a graph that fails at run time. Each is refused; no output is written."""
+    from onnx import helper
+
+    from fgcloud.inference.backends import read_onnx
+
+    _, meta = read_onnx(shipped_exports["onnx"])
+    starts = helper.make_tensor("starts", 7, [1], [0])
+    ends = helper.make_tensor("ends", 7, [1], [5])
+    axes = helper.make_tensor("axes", 7, [1], [1])
+    five = [helper.make_node("Constant", [], ["s"], value=starts), helper.make_node("Constant", [], ["e"], value=ends),
+            helper.make_node("Constant", [], ["a"], value=axes), helper.make_node("Slice", ["features", "s", "e", "a"], ["f5"])]
+    cases = {
+        "renamed": (five + [helper.make_node("Identity", ["f5"], ["logits"])],
+                    ["feats" if n == "features" else n for n in meta["input_names"]], "inputs and outputs are not those"),
+        "one_row": (five + [helper.make_node("Constant", [], ["a0"], value=helper.make_tensor("a0", 7, [1], [0])),
+                            helper.make_node("ReduceMean", ["f5", "a0"], ["logits"], keepdims=1)], None,
+                    "(1, 5) logits for a tile of 60653 points"),
+        "nan": (five + [helper.make_node("Sub", ["f5", "f5"], ["z"]), helper.make_node("Div", ["z", "z"], ["logits"])],
+                None, "non-finite logits"),
+        "fails": ([helper.make_node("Reshape", ["features", "up_0"], ["logits"])], None, "the graph failed on a tile"),
+    }
+    for name, (nodes, names, needle) in cases.items():
+        if name == "renamed":
+            nodes = [helper.make_node("Slice", ["feats", "s", "e", "a"], ["f5"]) if n.op_type == "Slice" else n
+                     for n in nodes]
+        path = fake_export(tmp_path / f"{name}.onnx", meta, nodes, names)
+        out = tmp_path / f"{name}.laz"
+        _one_line_error(runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(path)]), needle)
+        assert not out.exists()
+    good = fake_export(tmp_path / "good.onnx", meta, five + [helper.make_node("Identity", ["f5"], ["logits"])])
+    segment([str(SAMPLE), "-o", str(tmp_path / "good.laz"), "--weights", str(good)])  # the checks let a fitting graph run
+
+
+def test_external_tensors_are_refused_wherever_they_hide(shipped_exports, tmp_path):
+    """External data in a sparse initializer or inside an If branch (onnxruntime would read the file)."""
+    from onnx import TensorProto, helper
+
+    from fgcloud.inference.backends import read_onnx
+
+    _, meta = read_onnx(shipped_exports["onnx"])
+    (tmp_path / "secret.bin").write_bytes(b"A" * 64)
+
+    def external(name: str) -> TensorProto:
+        t = TensorProto(name=name, data_type=TensorProto.FLOAT, dims=[5], data_location=TensorProto.EXTERNAL)
+        t.external_data.add(key="location", value="secret.bin")
+        return t
+
+    const = helper.make_node("Constant", [], ["c"], value=external("c"))
+    branch = helper.make_graph([const], "then", [], [helper.make_tensor_value_info("c", TensorProto.FLOAT, None)])
+    cond = helper.make_tensor("cond", TensorProto.BOOL, [], [True])
+    nodes = [helper.make_node("Constant", [], ["b"], value=cond),
+             helper.make_node("If", ["b"], ["logits"], then_branch=branch, else_branch=branch)]
+    in_if = fake_export(tmp_path / "if.onnx", meta, nodes)
+    sparse = fake_export(tmp_path / "sparse.onnx", meta, [helper.make_node("Identity", ["features"], ["logits"])])
+    import onnx
+
+    model = onnx.load(str(sparse))
+    model.graph.sparse_initializer.add().CopyFrom(helper.make_sparse_tensor(
+        external("v"), helper.make_tensor("i", TensorProto.INT64, [5], [0, 1, 2, 3, 4]), [5]))
+    onnx.save_model(model, sparse)
+    for path in (in_if, sparse):
+        result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "x.laz"), "--weights", str(path)])
+        _one_line_error(result, str(path), "stored in external files")
+    assert not (tmp_path / "x.laz").exists()

@@ -55,7 +55,7 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 Jobs = Annotated[int, typer.Option("--jobs", "-j", help="Worker processes over tiles (-1: one per core).")]
 TilePoints = Annotated[int, typer.Option("--tile-points", help="Maximum core points per tile.")]
 BackendOpt = Annotated[Backend, typer.Option("--backend", help="Where the network runs: torch, onnx (onnxruntime; "
-                                             "pip install 'fgcloud[onnx]'), auto (onnx for an .onnx --weights, else torch).")]
+                                             "pip install 'fgcloud\\[onnx]'), auto (onnx for an .onnx --weights, else torch).")]
 TmpDir = Annotated[Optional[str], typer.Option("--tmp-dir", help="Folder for spill files (default: system temp).")]
 ReportOpt = Annotated[Optional[Path], typer.Option("--report", help="Write a JSON report (config, counts, timings).")]
 BoundsOpt = Annotated[Optional[str], typer.Option(
@@ -75,7 +75,7 @@ class ExecutorChoice(str, Enum):
 
 
 ExecutorOpt = Annotated[ExecutorChoice, typer.Option("--executor", help="Catalog: run the files here (local) or "
-                                                     "as tasks on a Dask cluster (dask; pip install 'fgcloud[dask]').")]
+                                                     "as tasks on a Dask cluster (dask; pip install 'fgcloud\\[dask]').")]
 SchedulerOpt = Annotated[str, typer.Option("--scheduler", help="With --executor dask: a scheduler address "
                                            "(tcp://host:8786) or local:N for N local worker processes.")]
 RetriesOpt = Annotated[int, typer.Option("--retries", help="With --executor dask: runs of a file whose worker died.")]
@@ -793,7 +793,7 @@ def benchmark(
 def segment(
     inputs: Inputs,
     output: Output,
-    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model file, or a shipped model's name (default: fgnet-v0-ign).")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint, an .onnx from fgcloud export, or a shipped model's name (default: fgnet-v0-ign).")] = None,
     device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
     write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
@@ -961,7 +961,7 @@ def train(
 @cli_errors
 def export_cmd(
     output: Annotated[str, typer.Option("--output", "-o", metavar="MODEL", help="The exported file: *.onnx (onnx), "
-                                        "*.pt or *.ts (torchscript).")],
+                                        "*.pt, *.ts or *.torchscript (torchscript).")],
     format_: Annotated[ExportFormat, typer.Option("--format", help="onnx (onnxruntime, C++, GPU servers) or "
                                                   "torchscript (torch.jit.load, libtorch).")] = ExportFormat.onnx,
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint or a shipped model's name "
@@ -993,7 +993,7 @@ def export_cmd(
 @cli_errors
 def evaluate(
     files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ/PLY files, folders or quoted globs.")],
-    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model file (default: the shipped weights).")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint or .onnx export (default: the shipped weights).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
@@ -1030,11 +1030,12 @@ def evaluate(
         raise OptionError(f"--source {source}: --protocol {proto.name} reads the files' {proto.dataset} codes")
     source = proto.dataset if proto else source or "asprs"
     dev = resolve_device(device.value)
-    model, class_map, state = load_network(resolve_weights(weights), dev, backend.value)
-    class_map.for_source(source)  # refuse an unknown source before any work
-    if proto:
-        protocols.check_classes(proto, class_map.names)
     with open_clouds(files, crop=crop, skip_outside=len(files) > 1) as clouds:
+        # the inputs are checked first: a checkpoint on --backend onnx takes ~20 s to export
+        model, class_map, state = load_network(resolve_weights(weights), dev, backend.value)
+        class_map.for_source(source)  # refuse an unknown source before any work
+        if proto:
+            protocols.check_classes(proto, class_map.names)
         if crop is not None:
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,

@@ -58,11 +58,31 @@ class OnnxNetwork:
         except Exception as exc:
             raise InputError(f"{source}: the stored model config is not valid ({str(exc)[:200]})") from None
         self.providers = session.get_providers()
+        from fgcloud.models.export import input_names
+
+        inputs, outputs = [i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()]
+        if inputs != input_names(self.cfg.stages) or outputs != ["logits"]:
+            raise InputError(f"{source}: its graph's inputs and outputs are not those of an fgcloud export of a "
+                             f"{self.cfg.stages}-stage model (inputs {', '.join(inputs)[:120]}; outputs {', '.join(outputs)})")
 
     def logits(self, prepared) -> np.ndarray:
+        """(N0, C) float32 logits of a prepared tile; a graph that fails or returns anything else is an error."""
         from fgcloud.models.export import flat_inputs
 
-        return self.session.run(["logits"], flat_inputs(prepared, self.cfg.stages))[0]
+        try:
+            out = self.session.run(["logits"], flat_inputs(prepared, self.cfg.stages))[0]
+        except Exception as exc:
+            message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"{self.source}: the graph failed on a tile of {prepared.n_points} points "
+                             f"({message[:200]})") from None
+        want = (prepared.n_points, self.cfg.num_classes)
+        if not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != want:
+            got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+            raise InputError(f"{self.source}: the graph returned {got} logits for a tile of {want[0]} points "
+                             f"(expected float32 {want})")
+        if not np.isfinite(out).all():
+            raise InputError(f"{self.source}: the graph returned non-finite logits on a tile of {want[0]} points")
+        return out
 
     def eval(self) -> OnnxNetwork:
         return self
@@ -86,18 +106,20 @@ def read_onnx(path: str | Path) -> tuple[bytes, dict]:
     if p.stat().st_size > MAX_ONNX_BYTES:
         raise InputError(f"{path}: {p.stat().st_size} bytes: too large for an fgcloud ONNX export")
     data = p.read_bytes()
+    if not data:
+        raise InputError(f"{path}: empty file")
     try:
         proto = onnx.load_model_from_string(data)
     except Exception as exc:
         raise InputError(f"{path}: not a readable ONNX file ({type(exc).__name__})") from None
-    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
-        raise InputError(f"{path}: refused: its tensors are stored in external files (fgcloud exports hold their "
-                         "weights inside the .onnx)")
+    if any(_external(t) for t in _tensors(proto)):
+        raise InputError(f"{path}: refused: some of its tensors are stored in external files (fgcloud exports hold "
+                         "their weights inside the .onnx; an external path can point at any file)")
     props = {m.key: m.value for m in proto.metadata_props}
     try:
         meta = json.loads(props[META_KEY])
-    except (KeyError, ValueError):
-        raise InputError(f"{path}: not an fgcloud export (no {META_KEY!r} metadata; write one with "
+    except (KeyError, ValueError, RecursionError):
+        raise InputError(f"{path}: not an fgcloud export (no readable {META_KEY!r} metadata; write one with "
                          "fgcloud export)") from None
     if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
         found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
@@ -108,11 +130,46 @@ def read_onnx(path: str | Path) -> tuple[bytes, dict]:
     return data, meta
 
 
+def _tensors(proto):
+    """Every tensor of an ONNX model: initializers, sparse initializers, node attributes, in every
+    subgraph (If / Loop / Scan bodies) and every local function."""
+    def graph(g):
+        yield from g.initializer
+        for sparse in g.sparse_initializer:
+            yield sparse.values
+            yield sparse.indices
+        yield from nodes(g.node)
+
+    def nodes(items):
+        for node in items:
+            for attr in node.attribute:
+                if attr.HasField("t"):
+                    yield attr.t
+                yield from attr.tensors
+                for sparse in [attr.sparse_tensor, *attr.sparse_tensors]:
+                    yield sparse.values
+                    yield sparse.indices
+                if attr.HasField("g"):
+                    yield from graph(attr.g)
+                for sub in attr.graphs:
+                    yield from graph(sub)
+
+    yield from graph(proto.graph)
+    for function in proto.functions:
+        yield from nodes(function.node)
+
+
+def _external(tensor) -> bool:
+    import onnx
+
+    return tensor.data_location == onnx.TensorProto.EXTERNAL or len(tensor.external_data) > 0
+
+
 def onnx_session(model: bytes, device: str, threads: int = 0, source: str = "model"):
     """An onnxruntime session on ``device`` (cuda: the CUDA execution provider, which must be installed)."""
     ort = onnxruntime()
     options = ort.SessionOptions()
-    options.log_severity_level = 3  # onnxruntime's warnings are not the user's business
+    options.log_severity_level = 4  # onnxruntime's own log lines are not the user's business: errors come as one line
     if threads:
         options.intra_op_num_threads = threads
     providers = ["CPUExecutionProvider"]
@@ -192,7 +249,7 @@ def export_model(weights: str, fmt: str, dest: str, force: bool = False) -> dict
     if dest == "-":
         raise OptionError("-o -: an export is a binary model file; give a file name")
     if not str(dest).lower().endswith(EXPORT_SUFFIXES[fmt]):
-        raise OptionError(f"-o {dest}: a {fmt} export is named *{' or *'.join(EXPORT_SUFFIXES[fmt])}")
+        raise OptionError(f"-o {dest}: an export to {fmt} is named *{' or *'.join(EXPORT_SUFFIXES[fmt])}")
     if is_onnx(weights):
         raise OptionError(f"--weights {weights}: already an ONNX export; export reads a checkpoint (.pt)")
     target = Path(dest)

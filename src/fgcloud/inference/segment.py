@@ -137,6 +137,8 @@ def load_predictor(run: SegmentRun):
         torch.set_num_threads(run.threads)
     weights = resolve_weights(run.weights)
     model, class_map, state = load_network(weights, device, run.backend, run.threads)
+    if run.compile == "on" and getattr(model, "backend", "torch") != "torch":
+        raise OptionError("--compile on applies to the torch backend; onnxruntime optimises its graph itself")
     batch = run.batch_points if run.batch_points >= 0 else default_batch_points(device)
     inputs = state.get("inputs") or {}
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {})
