@@ -163,6 +163,12 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
 COMPILE_AUTO_POINTS = 2_000_000
 
 
+#: rows per FG-Conv block once compiled: inductor fuses the element-wise chains, so the eager reason for
+#: 2^14 rows (temporaries under glibc's mmap threshold) does not hold. segment --compile auto on 10^7 points
+#: (benchmarks/memory.py, one run each): 2^16 rows 98.0 s / 2,227 MB peak RSS, 2^14 rows 115.9 s / 2,414 MB
+COMPILED_ROWS = 1 << 16
+
+
 def compile_first_levels(model, levels: int = 2) -> None:
     """``torch.compile`` the FG-Conv of the first ``levels`` encoder stages in place.
 
@@ -180,6 +186,7 @@ def compile_first_levels(model, levels: int = 2) -> None:
         if not getattr(conv, "compiled_rows", False):
             conv._rows = torch.compile(conv._rows, dynamic=True)
             conv.compiled_rows = True
+            conv.inference_rows = COMPILED_ROWS
 
 
 def default_autocast(device: str) -> tuple[str, str] | None:

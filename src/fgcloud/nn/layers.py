@@ -22,7 +22,8 @@ from torch.nn import functional as F
 #: about 40 MB of temporaries (1.3 GB for a whole 5x10^5-point tile). Each temporary then stays under glibc's
 #: 32 MB mmap threshold and is reused from the heap instead of being mapped and page-faulted afresh: the eager
 #: forward of a 3.3x10^5-point tile took 1.50-1.80 s with 2^14 rows vs 2.07-2.43 s with 2^16 (peak RSS 944-997 vs
-#: 1,271-1,310 MB; 2^12, 2^13 and 2^15 were in between; median of 3, two alternating rounds)
+#: 1,271-1,310 MB; 2^12, 2^13 and 2^15 were in between; median of 3, two alternating rounds). torch.compiled
+#: levels use ``inference.predict.COMPILED_ROWS`` instead (fused kernels: larger blocks are better there)
 INFERENCE_ROWS = 1 << 14
 
 
