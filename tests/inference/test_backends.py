@@ -43,14 +43,44 @@ def test_onnx_labels_agree_with_torch_on_real_files(rel, shipped_exports, tmp_pa
 
 
 def test_a_checkpoint_on_backend_onnx_is_exported_in_memory(tmp_path):
-    """--backend onnx with the shipped checkpoint: exported on the fly, the same labels as torch, nothing left behind."""
+    """--backend onnx with a checkpoint that has no export beside it (a copy of the shipped one; a stale
+    .onnx beside it does not count): exported on the fly, the same labels as torch, nothing left behind."""
+    import shutil
+
+    from fgcloud.models.pretrained import resolve_weights
+
+    folder = tmp_path / "w"
+    folder.mkdir()
+    weights = shutil.copy(resolve_weights(None), folder / "copy.pt")
+    (folder / "copy.onnx").write_bytes(b"not the export of copy.pt")
     segment([str(SAMPLE), "-o", str(tmp_path / "torch.laz")])
-    result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "onnx.laz"), "--backend", "onnx", "-q"])
+    result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "onnx.laz"), "--backend", "onnx", "-q",
+                                 "--weights", str(weights)])
     assert result.exit_code == 0, result.output
-    assert "exporting fgnet-v0-ign.pt to ONNX" in result.output
+    assert "exporting copy.pt to ONNX" in result.output
     a, b = laspy.read(tmp_path / "torch.laz"), laspy.read(tmp_path / "onnx.laz")
     assert (np.asarray(a.classification) == np.asarray(b.classification)).mean() >= 0.999
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx.laz", "torch.laz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx.laz", "torch.laz", "w"]
+    assert sorted(p.name for p in folder.iterdir()) == ["copy.onnx", "copy.pt"]
+
+
+def test_the_shipped_model_has_its_export_in_the_package(tmp_path):
+    """The shipped .onnx was exported from the shipped checkpoint's exact bytes, so --backend onnx uses it at once
+    (no 20 s export) and labels as torch does."""
+    from fgcloud.inference.backends import read_onnx, sha256
+    from fgcloud.models.pretrained import resolve_weights
+
+    weights = Path(resolve_weights(None))
+    _, meta = read_onnx(weights.with_suffix(".onnx"))
+    assert meta["weights_sha256"] == sha256(weights), "re-export: fgcloud export -o src/fgcloud/weights/fgnet-v0-ign.onnx"
+    segment([str(SAMPLE), "-o", str(tmp_path / "torch.laz")])
+    result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "onnx.laz"), "--backend", "onnx", "-q",
+                                 "--report", str(tmp_path / "r.json")])
+    assert result.exit_code == 0, result.output
+    assert "exporting" not in result.output
+    assert json.loads((tmp_path / "r.json").read_text())["backend"] == "onnx"
+    a, b = laspy.read(tmp_path / "torch.laz"), laspy.read(tmp_path / "onnx.laz")
+    assert (np.asarray(a.classification) == np.asarray(b.classification)).mean() >= 0.999
 
 
 def test_run_segment_and_evaluate_take_the_backend(shipped_exports, tmp_path):

@@ -5,8 +5,9 @@ and a GPU is visible).
 ``load_network`` reads ``--weights`` (a checkpoint, a shipped model's name, or an ``.onnx`` file
 written by ``fgcloud export``) and returns what ``Predictor`` runs: an ``FGNet`` or an
 ``OnnxNetwork``, with the class map and the stored inputs (SMRF parameters, training domain).
-A checkpoint on ``--backend onnx`` is exported in memory first (about 20 s here, said on stderr);
-``fgcloud export`` once and ``--weights MODEL.onnx`` skips that.
+A checkpoint ``NAME.pt`` on ``--backend onnx`` runs ``NAME.onnx`` beside it when that was exported from
+the checkpoint's exact bytes (the shipped model has one in the package); otherwise it is exported in
+memory first (about 20 s here, said on stderr).
 """
 
 from __future__ import annotations
@@ -196,6 +197,35 @@ def resolve_backend(backend: str, weights: str) -> str:
     return "torch" if backend == "auto" else backend
 
 
+def sha256(path: str | Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _export_beside(weights: str) -> str | None:
+    """``NAME.onnx`` beside the checkpoint ``NAME.pt`` when it was exported from these exact bytes (its
+    metadata's ``weights_sha256``), else None: ``--backend onnx`` then skips the export (the shipped model
+    has one in the package)."""
+    import onnx
+
+    from fgcloud.models.export import META_KEY
+
+    candidate = Path(weights).with_suffix(".onnx")
+    if not candidate.is_file() or not Path(weights).is_file():
+        return None
+    try:
+        props = {m.key: m.value for m in onnx.load(str(candidate), load_external_data=False).metadata_props}
+        meta = json.loads(props[META_KEY])
+    except Exception:  # not one of ours: the checkpoint is exported as it would be without it
+        return None
+    return str(candidate) if isinstance(meta, dict) and meta.get("weights_sha256") == sha256(weights) else None
+
+
 def load_network(weights: str, device: str, backend: str = "auto", threads: int = 0):
     """(network, class map, stored state) for ``Predictor``: an ``FGNet`` (torch) or an ``OnnxNetwork``."""
     from fgcloud.models.weights import load_model
@@ -203,8 +233,9 @@ def load_network(weights: str, device: str, backend: str = "auto", threads: int 
     backend = resolve_backend(backend, weights)
     if backend == "torch":
         return load_model(weights, device)
-    if is_onnx(weights):
-        data, meta = read_onnx(weights)
+    beside = _export_beside(weights) if not is_onnx(weights) else None
+    if is_onnx(weights) or beside is not None:
+        data, meta = read_onnx(beside or weights)
     else:
         onnxruntime()  # before a 20 s export
         from fgcloud.models.export import export_onnx_bytes, metadata
@@ -213,7 +244,7 @@ def load_network(weights: str, device: str, backend: str = "auto", threads: int 
         t = time.perf_counter()
         print(f"fgcloud: exporting {Path(weights).name} to ONNX for --backend onnx (about 20 s; fgcloud export "
               "once and pass the .onnx with --weights to skip this)", file=sys.stderr)
-        meta = metadata(model, state, Path(weights).name)
+        meta = metadata(model, state, Path(weights).name, sha256(weights))
         data = export_onnx_bytes(model, meta)
         meta["export_s"] = time.perf_counter() - t
     network = OnnxNetwork(onnx_session(data, device, threads, str(weights)), meta, str(weights))
@@ -259,7 +290,7 @@ def export_model(weights: str, fmt: str, dest: str, force: bool = False) -> dict
     if fmt == "onnx":
         onnxruntime()  # the extra that brings onnx and onnxscript too
     model, _, state = load_model(weights, "cpu")
-    meta = metadata(model, state, Path(weights).name)
+    meta = metadata(model, state, Path(weights).name, sha256(weights))
     t = time.perf_counter()
     data = export_onnx_bytes(model, meta) if fmt == "onnx" else export_torchscript_bytes(model, meta)
     seconds = time.perf_counter() - t

@@ -168,11 +168,13 @@ def _blocked_rows(conv, xyz: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor
     return out.reshape(blocks * INFERENCE_ROWS, -1)[:n]
 
 
-def metadata(model: FGNet, state: dict, weights_name: str) -> dict:
-    """What an exported file carries: enough to label a file without the checkpoint."""
+def metadata(model: FGNet, state: dict, weights_name: str, weights_sha256: str = "") -> dict:
+    """What an exported file carries: enough to label a file without the checkpoint, and the SHA-256 of
+    the checkpoint it came from (``inference.backends`` uses an export beside a checkpoint only when it matches)."""
     from fgcloud import __version__
 
     return {"format": EXPORT_FORMAT, "fgcloud_version": __version__, "weights": weights_name,
+            "weights_sha256": weights_sha256,
             "config": json.loads(json.dumps(model.cfg.to_dict())), "class_map": state["class_map"],
             "feature_set": model.cfg.feature_set, "inputs": state.get("inputs") or {},
             "input_names": input_names(model.cfg.stages), "output_names": ["logits"]}
