@@ -250,7 +250,7 @@ def predict_tiles(predictor: Predictor, tiles: Sequence[Tile], workers: int = 1,
                 continue
             pending.append((tile, index, item))
             size = sum(p.n_points for _, _, (p, _) in pending)
-            upcoming = tiles[i + 1].n_core + tiles[i + 1].n_halo if i + 1 < len(tiles) else 0
+            upcoming = tiles[i + 1].n_core + tiles[i + 1].n_halo + tiles[i + 1].n_context if i + 1 < len(tiles) else 0
             if i + 1 == len(tiles) or size + upcoming > predictor.batch_points:
                 yield from _flush(predictor, pending, on_tile)
                 pending = []

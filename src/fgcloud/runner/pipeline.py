@@ -235,6 +235,8 @@ def _run_segment(clouds: list[PointCloud], part: list[Stage], targets: list[str]
         info["tiles"] = len(tiled.tiles)
     for stage in part:
         stage.run(ctx)
+    for tile in tiled.tiles:  # every tile job is done: the spill's disk goes back before the outputs take theirs
+        tile.remove()
     # headers: each stage's output adds its dimensions to the previous one's
     headers: list[list[OutputHeader]] = []
     for c in clouds:

@@ -50,6 +50,22 @@ BLOCK_DTYPE = np.dtype(
     ]
 )
 
+#: How a tile's points are stored on disk (the spill): the raw integer coordinates of the input records
+#: instead of float64 metres (31 instead of 43 bytes a point); ``SpillCodec`` turns them back into
+#: BLOCK_DTYPE with the same arithmetic as ``to_block``, so a tile job sees the same bits.
+SPILL_DTYPE = np.dtype(
+    [
+        ("X", "<i4"),
+        ("Y", "<i4"),
+        ("Z", "<i4"),
+        *[(name, BLOCK_DTYPE[name].str) for name in BLOCK_DTYPE.names[3:]],
+    ]
+)
+
+#: Work-folder bytes a run may need per point after pass 1 (spill with a generous halo, result columns,
+#: an output): the record cache of a compressed input is made only if it fits beside them.
+LATER_BYTES_PER_POINT = 2 * SPILL_DTYPE.itemsize + 32
+
 #: Widening of the halo test (metres) that absorbs rounding of points onto cell borders.
 HALO_SLACK = 1e-6
 #: Spill bound: halo copies may number at most this many times the points (plus HALO_FREE_POINTS).
@@ -64,8 +80,46 @@ Progress = Callable[[str, int], None]
 
 
 @dataclass(frozen=True)
+class SpillCodec:
+    """What turns SPILL_DTYPE records back into BLOCK_DTYPE: per input, its first global index, scales,
+    offsets and metric factors, and the cloud origin. Small and picklable (it travels with every Tile)."""
+
+    starts: tuple[int, ...]
+    scales: tuple[tuple[float, float, float], ...]
+    offsets: tuple[tuple[float, float, float], ...]
+    factors: tuple[tuple[float, float], ...]
+    origin: tuple[float, float, float]
+
+    def encode(self, points: laspy.ScaleAwarePointRecord, first_index: int) -> np.ndarray:
+        """The records as SPILL_DTYPE (raw coordinates, the attributes and global indices of ``to_block``)."""
+        out = np.empty(len(points), dtype=SPILL_DTYPE)
+        out["X"], out["Y"], out["Z"] = points.X, points.Y, points.Z
+        _attributes(points, out, first_index)
+        return out
+
+    def decode(self, raw: np.ndarray) -> np.ndarray:
+        """SPILL_DTYPE records (in global index order) as BLOCK_DTYPE, bit for bit what ``to_block`` gives."""
+        out = np.empty(len(raw), dtype=BLOCK_DTYPE)
+        for name in BLOCK_DTYPE.names[3:]:
+            out[name] = raw[name]
+        # points keep their global order in a spill file, so each input's points are one slice
+        bounds = np.searchsorted(raw["index"], np.asarray(self.starts[1:], dtype=np.int64))
+        edges = [0, *bounds.tolist(), len(raw)]
+        for k in range(len(self.starts)):
+            a, b = edges[k], edges[k + 1]
+            if b > a:
+                xyz = [_metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d],
+                               self.factors[k][min(d, 1)], self.origin[d]) for d, axis in enumerate("XYZ")]
+                out["x"][a:b], out["y"][a:b], out["z"][a:b] = xyz
+        return out
+
+
+@dataclass(frozen=True)
 class Tile:
-    """One tile: its core rectangle (metres, relative to the cloud origin) and its spill files."""
+    """One tile: its core rectangle (metres, relative to the cloud origin) and its spill files.
+
+    Core and halo points are SPILL_DTYPE records (``codec`` decodes them); ``context_path`` holds the
+    neighbouring files' points of the halo, already BLOCK_DTYPE (catalogs only)."""
 
     id: int
     bounds: tuple[float, float, float, float]
@@ -73,27 +127,67 @@ class Tile:
     halo_path: str
     n_core: int
     n_halo: int
+    codec: SpillCodec | None = None
+    context_path: str = ""
+    n_context: int = 0
 
     def load(self) -> tuple[np.ndarray, np.ndarray]:
         """The tile's core and halo points, each a BLOCK_DTYPE array in global input order."""
-        return _read_block(self.core_path, self.n_core), _read_block(self.halo_path, self.n_halo)
+        core = self._decode(_read_block(self.core_path, self.n_core, SPILL_DTYPE))
+        halo = self._decode(_read_block(self.halo_path, self.n_halo, SPILL_DTYPE))
+        if self.n_context:  # context indices come after every point of the cloud: appended last
+            halo = np.concatenate([halo, _read_block(self.context_path, self.n_context, BLOCK_DTYPE)])
+        return core, halo
+
+    def _decode(self, raw: np.ndarray) -> np.ndarray:
+        if len(raw) == 0:
+            return np.empty(0, dtype=BLOCK_DTYPE)
+        assert self.codec is not None
+        return self.codec.decode(raw)
+
+    def remove(self) -> None:
+        """Delete the tile's spill files (done with it: a long run gives its disk back tile by tile)."""
+        for path in (self.core_path, self.halo_path, self.context_path):
+            if path:
+                Path(path).unlink(missing_ok=True)
 
 
-def _read_block(path: str, n: int) -> np.ndarray:
+def _read_block(path: str, n: int, dtype: np.dtype) -> np.ndarray:
     if n == 0:
-        return np.empty(0, dtype=BLOCK_DTYPE)
-    return np.fromfile(path, dtype=BLOCK_DTYPE, count=n)
+        return np.empty(0, dtype=dtype)
+    block = np.fromfile(path, dtype=dtype, count=n)
+    if len(block) != n:
+        raise OSError(f"{path}: spill file holds {len(block)} of its {n} points (removed or truncated while the "
+                      "run went on)")
+    return block
+
+
+def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin: float) -> np.ndarray:
+    """Raw integer coordinates as metres relative to the cloud origin: laspy's ``raw * scale + offset``
+    (``ScaledArrayView``), then the unit factor and the origin, in this order (the spill relies on it)."""
+    return (raw * np.float64(scale) + np.float64(offset)) * np.float64(factor) - np.float64(origin)
 
 
 class RecordStore:
-    """The raw point records of one input, readable by range: in place for LAS, cached otherwise."""
+    """The raw point records of one input, readable by range: in place for LAS, cached otherwise.
+
+    ``cache_path`` None on a compressed input means no cache: every pass decodes the file again (chosen
+    when the work folder's disk cannot hold the cache beside the spill, see ``TiledCloud._decode``)."""
 
     def __init__(self, cloud: PointCloud, cache_path: Path | None) -> None:
         self.cloud = cloud
         self.cache_path = cache_path
         self.dtype = cloud.header.point_format.dtype()
+        self._stamp = _stamp(cloud)
+
+    @property
+    def decodes(self) -> bool:
+        """True if every pass decodes the input again (a compressed input without a record cache)."""
+        return self.cache_path is None and not self.cloud.direct_records
 
     def read(self, start: int, count: int) -> laspy.ScaleAwarePointRecord:
+        if self.decodes:
+            raise ValueError("a store that decodes its input is read in order, with chunks()")
         if self.cache_path is None:
             array = self.cloud.read_records(start, count)
         else:
@@ -107,8 +201,25 @@ class RecordStore:
 
     def chunks(self, chunk: int) -> Iterator[tuple[int, laspy.ScaleAwarePointRecord]]:
         """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time."""
+        if self.decodes:
+            if _stamp(self.cloud) != self._stamp:
+                raise InputError(f"{self.cloud.name}: changed while being read (its size or modification time "
+                                 "is not what it was when the run began)")
+            start = 0
+            for records in self.cloud.chunks(chunk):
+                yield start, records
+                start += len(records)
+            return
         for start in range(0, self.cloud.point_count, chunk):
             yield start, self.read(start, min(chunk, self.cloud.point_count - start))
+
+
+def _stamp(cloud: PointCloud) -> tuple[int, int] | None:
+    try:
+        st = os.stat(cloud.path)
+    except OSError:
+        return None
+    return st.st_size, st.st_mtime_ns
 
 
 def metric_factors(cloud: PointCloud) -> tuple[float, float]:
@@ -129,14 +240,18 @@ def to_block(points: laspy.ScaleAwarePointRecord, factors: tuple[float, float], 
              first_index: int) -> np.ndarray:
     """Convert laspy records to BLOCK_DTYPE (metres relative to ``origin``). Shape (n,)."""
     out = np.empty(len(points), dtype=BLOCK_DTYPE)
-    out["x"] = np.asarray(points.x) * factors[0] - origin[0]
-    out["y"] = np.asarray(points.y) * factors[0] - origin[1]
-    out["z"] = np.asarray(points.z) * factors[1] - origin[2]
+    scales, offsets = points.scales, points.offsets
+    for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
+        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[min(d, 1)], origin[d])
+    _attributes(points, out, first_index)
+    return out
+
+
+def _attributes(points: laspy.ScaleAwarePointRecord, out: np.ndarray, first_index: int) -> None:
     names = set(points.point_format.dimension_names)
     for name in ("intensity", "return_number", "number_of_returns", "classification", "red", "green", "blue"):
         out[name] = np.asarray(points[name]) if name in names else 0
     out["index"] = np.arange(first_index, first_index + len(points), dtype=np.int64)
-    return out
 
 
 class TiledCloud:
@@ -248,7 +363,7 @@ class TiledCloud:
                 f"--tile-points {tile_points:,} with a halo of {self.halo:g} m would copy {halo:,} halo points, "
                 f"{halo / max(n, 1):.0f} times the {n:,} points (the limit is {MAX_HALO_RATIO} times): "
                 f"use --tile-points {suggest:,} or more, or a smaller halo")
-        need = (n + halo) * BLOCK_DTYPE.itemsize
+        need = (n + halo) * SPILL_DTYPE.itemsize
         free = shutil.disk_usage(self.workdir).free
         if need > free:
             raise OptionError(f"{self.workdir}: tiling needs {need / 1e9:.2f} GB of spill here and {free / 1e9:.2f} GB "
@@ -271,17 +386,22 @@ class TiledCloud:
 
         cache_bytes = sum(c.point_count * c.header.point_format.size for c in self.clouds if not c.direct_records)
         free = shutil.disk_usage(self.workdir).free
-        if cache_bytes > free:
-            names = ", ".join(c.name for c in self.clouds if not c.direct_records)
-            raise OptionError(f"{names}: decoding needs {cache_bytes / 1e9:.2f} GB of record cache in {self.workdir} "
-                              f"and {free / 1e9:.2f} GB are free there: give --tmp-dir a folder on a larger disk")
+        later = self.n_points * LATER_BYTES_PER_POINT
+        cached = not cache_bytes or cache_bytes + later <= free
+        if not cached:
+            for c in self.clouds:
+                if not c.direct_records:
+                    c.warnings.append(
+                        f"{c.name}: {self.workdir} has {free / 1e9:.1f} GB free, short of the {cache_bytes / 1e9:.1f} GB "
+                        f"record cache plus ~{later / 1e9:.1f} GB of spill and results: decoding the file again in "
+                        "each pass instead (slower; --tmp-dir on a larger disk avoids it)")
         lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
         for k, cloud in enumerate(self.clouds):
-            cache = None if cloud.direct_records else self.workdir / f"records_{k:03d}.bin"
+            cache = None if cloud.direct_records or not cached else self.workdir / f"records_{k:03d}.bin"
+            store = RecordStore(cloud, cache)  # its stamp of the input: later passes check the file is the same
             out = open(cache, "wb") if cache is not None else None
             try:
-                if cache is None:
-                    store = RecordStore(cloud, None)
+                if cloud.direct_records:
                     source = (rec for _, rec in store.chunks(chunk_points))
                 else:
                     source = cloud.chunks(chunk_points)
@@ -310,7 +430,7 @@ class TiledCloud:
             finally:
                 if out is not None:
                     out.close()
-            self.stores.append(RecordStore(cloud, cache))
+            self.stores.append(store)
         self._replan_if_bounds_lie(lo, hi)
 
     def _replan_if_bounds_lie(self, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -358,12 +478,14 @@ class TiledCloud:
         for p_core, p_halo in paths:
             p_core.touch()
             p_halo.touch()
+        codec = self.codec()
         for k, store in enumerate(self.stores):
             for start, rec in store.chunks(chunk_points):
                 block = to_block(rec, self.factors[k], self.origin, int(self.offsets[k]) + start)
+                raw = codec.encode(rec, int(self.offsets[k]) + start)
                 ix, iy = grid.cells(block["x"], block["y"])
                 tile_of = cell_tile[ix, iy]
-                _append_grouped(block, tile_of, [p for p, _ in paths], core_n)
+                _append_grouped(raw, tile_of, [p for p, _ in paths], core_n)
                 if self.halo > 0 and len(cand):
                     cell = ix * grid.ny + iy
                     counts = ptr[cell + 1] - ptr[cell]
@@ -378,18 +500,31 @@ class TiledCloud:
                         & (x >= b[:, 0] - h) & (x < b[:, 1] + h)
                         & (y >= b[:, 2] - h) & (y < b[:, 3] + h)
                     )
-                    _append_grouped(block[point[inside]], t[inside], [p for _, p in paths], halo_n)
+                    _append_grouped(raw[point[inside]], t[inside], [p for _, p in paths], halo_n)
                 if progress:
                     progress("tile", len(rec))
+        context_n = np.zeros(n_tiles, dtype=np.int64)
+        context_paths = [self.workdir / f"tile_{t:06d}.context" for t in range(n_tiles)]
         if self.halo > 0 and self.context and n_tiles:
-            self._spill_context(bounds, [p for _, p in paths], halo_n)
+            self._spill_context(bounds, context_paths, context_n)
         self.tiles = [
-            Tile(t, tuple(bounds[t]), str(paths[t][0]), str(paths[t][1]), int(core_n[t]), int(halo_n[t]))
+            Tile(t, tuple(bounds[t]), str(paths[t][0]), str(paths[t][1]), int(core_n[t]), int(halo_n[t]), codec,
+                 str(context_paths[t]) if context_n[t] else "", int(context_n[t]))
             for t in range(n_tiles)
         ]
 
-    def _spill_context(self, bounds: np.ndarray, halo_paths: list[Path], halo_n: np.ndarray) -> None:
-        """Neighbouring files' points into the halo of every tile they are within ``halo`` of.
+    def codec(self) -> SpillCodec:
+        """How this cloud's spill files decode (see ``SpillCodec``)."""
+        return SpillCodec(
+            starts=tuple(int(o) for o in self.offsets[:-1]),
+            scales=tuple(tuple(float(v) for v in c.header.scales) for c in self.clouds),
+            offsets=tuple(tuple(float(v) for v in c.header.offsets) for c in self.clouds),
+            factors=tuple((float(f[0]), float(f[1])) for f in self.factors),
+            origin=tuple(float(v) for v in self.origin),
+        )
+
+    def _spill_context(self, bounds: np.ndarray, context_paths: list[Path], context_n: np.ndarray) -> None:
+        """Neighbouring files' points into the context file of every tile they are within ``halo`` of.
 
         Edge tiles are open-ended on the grid's outer sides (for clamped points of this file); for
         context the test uses the grid's real box there, so a neighbour's point far outside is not
@@ -404,7 +539,7 @@ class TiledCloud:
                 b = finite[t]
                 inside = (x >= b[0] - h) & (x < b[1] + h) & (y >= b[2] - h) & (y < b[3] + h)
                 if inside.any():
-                    _append_grouped(block[inside], np.full(int(inside.sum()), t), halo_paths, halo_n)
+                    _append_grouped(block[inside], np.full(int(inside.sum()), t), context_paths, context_n)
 
     def _halo_candidates(self, rects: list[TileRect]) -> tuple[np.ndarray, np.ndarray]:
         """CSR map: cell -> tiles whose halo-widened rectangle touches the cell."""
@@ -446,8 +581,7 @@ class TiledCloud:
     def cleanup(self) -> None:
         """Remove the spill and cache files."""
         for tile in self.tiles:
-            for p in (tile.core_path, tile.halo_path):
-                Path(p).unlink(missing_ok=True)
+            tile.remove()
         for store in self.stores:
             if store.cache_path is not None:
                 store.cache_path.unlink(missing_ok=True)

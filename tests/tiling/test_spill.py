@@ -1,0 +1,127 @@
+"""The spill on disk: raw integer coordinates that decode to the same bits, and runs without a record cache."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import laspy
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import fgcloud.tiling.tiled as tiled_module
+from fgcloud.cli.main import app
+from fgcloud.io import open_cloud
+from fgcloud.tiling import BLOCK_DTYPE, TiledCloud
+from fgcloud.tiling.tiled import SPILL_DTYPE, RecordStore
+from tests.conftest import FIXTURES, shared
+
+runner = CliRunner()
+IGN_GRID = "als/ign/tiles_770500_6277500"
+
+
+def reference_blocks(tiled: TiledCloud) -> np.ndarray:
+    """Every point as BLOCK_DTYPE by laspy's own scaled coordinates (the arithmetic the spill used to store)."""
+    out = np.empty(tiled.n_points, dtype=BLOCK_DTYPE)
+    for k, cloud in enumerate(tiled.clouds):
+        f = tiled.factors[k]
+        start = int(tiled.offsets[k])
+        for rec in cloud.chunks(100_000):
+            part = out[start : start + len(rec)]
+            part["x"] = np.asarray(rec.x) * f[0] - tiled.origin[0]
+            part["y"] = np.asarray(rec.y) * f[0] - tiled.origin[1]
+            part["z"] = np.asarray(rec.z) * f[1] - tiled.origin[2]
+            names = set(rec.point_format.dimension_names)
+            for name in BLOCK_DTYPE.names[3:-1]:
+                part[name] = np.asarray(rec[name]) if name in names else 0
+            part["index"] = np.arange(start, start + len(rec))
+            start += len(rec)
+    return out
+
+
+def rescaled_copy(src, dest, scale: float, offset: tuple[float, float, float]):
+    """A real file with other scales and offsets (coordinates re-quantised by laspy)."""
+    las = laspy.read(src)
+    las.change_scaling(scales=[scale] * 3, offsets=list(offset))
+    las.write(dest)
+    return dest
+
+
+@pytest.mark.parametrize("case", ["ign_pair", "feet", "copc_offsets", "ply", "mixed_scales"])
+def test_spill_decodes_to_the_bits_of_laspy_coordinates(tmp_path, case):
+    """Every tile's core and halo, decoded from the 31-byte spill records, equal byte for byte what laspy's
+    scaled coordinates give (the old 43-byte spill stored those), for one file, feet, odd scales and offsets,
+    PLY, and two files of different scales in one cloud."""
+    if case == "ign_pair":
+        paths = sorted(shared(IGN_GRID).glob("*.laz"))[:2]
+    elif case == "feet":
+        paths = [shared("io/autzen_trim.laz")]
+    elif case == "copc_offsets":
+        paths = [shared("io/lone-star.copc.laz")]
+    elif case == "ply":
+        paths = [FIXTURES / "simple_binary.ply"]
+    else:
+        first = sorted(shared(IGN_GRID).glob("*.laz"))[0]
+        paths = [first, rescaled_copy(sorted(shared(IGN_GRID).glob("*.laz"))[1], tmp_path / "rescaled.laz", 0.001,
+                                      (770_000.123, 6_277_000.456, -12.5))]
+    clouds = [open_cloud(p) for p in paths]
+    (tmp_path / "work").mkdir()
+    tiled = TiledCloud.build(clouds, tmp_path / "work", tile_points=20_000, halo=2.0)
+    ref = reference_blocks(tiled)
+    assert len(tiled.tiles) > 1 or case == "ply"
+    seen = 0
+    for tile in tiled.tiles:
+        assert os.path.getsize(tile.core_path) == tile.n_core * SPILL_DTYPE.itemsize
+        core, halo = tile.load()
+        for block in (core, halo):
+            assert block.dtype == BLOCK_DTYPE
+            assert block.tobytes() == ref[block["index"]].tobytes()
+        seen += len(core)
+    assert seen == tiled.n_points
+    tiled.close()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("command", [["filter"], ["sample", "--ratio", "0.3"]])
+def test_without_record_cache_the_output_is_the_same(tmp_path, monkeypatch, command):
+    """A disk too small for the record cache: the LAZ is decoded again in each pass, the output is the same
+    bytes, the user is told, and no cache file is written."""
+    src = shared(IGN_GRID) / "test_data_77055_627760_LA93_IGN69.laz"
+    res = run(*command, src, "-o", tmp_path / "cached.laz", "--tile-points", "20000")
+    assert res.exit_code == 0, res.output
+    made = []
+    real_open = open
+
+    def spy(path, mode="r", *a, **kw):
+        if "records_" in str(path) and "w" in mode:
+            made.append(path)
+        return real_open(path, mode, *a, **kw)
+
+    monkeypatch.setattr(tiled_module, "LATER_BYTES_PER_POINT", 10**15)
+    monkeypatch.setattr("builtins.open", spy)
+    res = run(*command, src, "-o", tmp_path / "decoded.laz", "--tile-points", "20000")
+    assert res.exit_code == 0, res.output
+    assert "decoding the file again in each pass" in res.stderr
+    assert not made
+    assert sha(tmp_path / "decoded.laz") == sha(tmp_path / "cached.laz")
+
+
+def test_a_file_changed_between_passes_is_an_error(tmp_path):
+    """Without a cache, each pass reads the input again: a file changed in between is refused, not mixed."""
+    src = tmp_path / "in.laz"
+    src.write_bytes((FIXTURES / "test_noepsg_043500_629205_IGN69.laz").read_bytes())
+    store = RecordStore(open_cloud(src), None)
+    assert store.decodes
+    assert sum(len(r) for _, r in store.chunks(1000)) == store.cloud.point_count
+    st = os.stat(src)
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(Exception, match="changed while being read"):
+        next(iter(store.chunks(1000)))
