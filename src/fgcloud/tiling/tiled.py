@@ -97,6 +97,11 @@ class SpillCodec:
         _attributes(points, out, first_index)
         return out
 
+    def xy(self, raw: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The metric x and y of SPILL_DTYPE records of input ``k`` (what ``decode`` gives them)."""
+        return tuple(_metres(raw[axis], self.scales[k][d], self.offsets[k][d], self.factors[k][0], self.origin[d])
+                     for d, axis in enumerate("XY"))
+
     def decode(self, raw: np.ndarray) -> np.ndarray:
         """SPILL_DTYPE records (in global index order) as BLOCK_DTYPE, bit for bit what ``to_block`` gives."""
         out = np.empty(len(raw), dtype=BLOCK_DTYPE)
@@ -481,19 +486,19 @@ class TiledCloud:
         codec = self.codec()
         for k, store in enumerate(self.stores):
             for start, rec in store.chunks(chunk_points):
-                block = to_block(rec, self.factors[k], self.origin, int(self.offsets[k]) + start)
                 raw = codec.encode(rec, int(self.offsets[k]) + start)
-                ix, iy = grid.cells(block["x"], block["y"])
+                px, py = codec.xy(raw, k)
+                ix, iy = grid.cells(px, py)
                 tile_of = cell_tile[ix, iy]
                 _append_grouped(raw, tile_of, [p for p, _ in paths], core_n)
                 if self.halo > 0 and len(cand):
                     cell = ix * grid.ny + iy
                     counts = ptr[cell + 1] - ptr[cell]
-                    point = np.repeat(np.arange(len(block)), counts)
+                    point = np.repeat(np.arange(len(raw)), counts)
                     first = np.repeat(ptr[cell] - np.cumsum(counts) + counts, counts)
                     t = cand[np.arange(len(point)) + first]
                     h = self.halo + HALO_SLACK
-                    x, y = block["x"][point], block["y"][point]
+                    x, y = px[point], py[point]
                     b = bounds[t]
                     inside = (
                         (t != tile_of[point])
