@@ -125,3 +125,42 @@ def test_a_file_changed_between_passes_is_an_error(tmp_path):
     os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     with pytest.raises(Exception, match="changed while being read"):
         next(iter(store.chunks(1000)))
+
+
+def test_a_las_file_changed_between_passes_is_an_error(tmp_path):
+    """LAS is read in place in every pass: the same check applies (a rewrite of the same size included)."""
+    src = tmp_path / "in.las"
+    src.write_bytes((FIXTURES / "warsaw_small.las").read_bytes())
+    store = RecordStore(open_cloud(src), None)
+    assert store.rereads and not store.decodes
+    assert sum(len(r) for _, r in store.chunks(1000)) == store.cloud.point_count
+    st = os.stat(src)
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(Exception, match="changed while being read"):
+        next(iter(store.chunks(1000)))
+
+
+def test_ply_points_in_memory_get_no_cache_and_no_warning(tmp_path, monkeypatch):
+    """PLY points are held in memory: no record cache is written for them, and a short disk says nothing."""
+    monkeypatch.setattr(tiled_module, "LATER_BYTES_PER_POINT", 10**15)
+    cloud = open_cloud(FIXTURES / "simple_binary.ply")
+    tiled = TiledCloud.build([cloud], tmp_path, tile_points=1000, halo=1.0)
+    assert not list(tmp_path.glob("records_*")) and not cloud.warnings
+    assert sum(len(r) for _, r in tiled.stores[0].chunks(100)) == cloud.point_count
+
+
+def test_tile_load_memory_is_the_result(tmp_path, monkeypatch):
+    """A tile load holds little more than its result: the spill is decoded in chunks into it (decoding it whole
+    held 99 bytes a point: the raw records, the result and float64 temporaries)."""
+    import tracemalloc
+
+    monkeypatch.setattr(tiled_module, "LOAD_CHUNK", 4096)
+    cloud = open_cloud(shared(IGN_GRID) / "test_data_77050_627755_LA93_IGN69.laz")
+    tiled = TiledCloud.build([cloud], tmp_path, tile_points=10**6, halo=0.0)
+    tile = tiled.tiles[0]
+    tracemalloc.start()
+    core, halo = tile.load()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert len(core) == cloud.point_count > 70_000
+    assert peak < 1.1 * (core.nbytes + halo.nbytes) + 4 * 4096 * BLOCK_DTYPE.itemsize

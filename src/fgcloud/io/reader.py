@@ -129,6 +129,11 @@ class PointCloud:
         """True if the file's point records can be read in place (uncompressed, standard layout)."""
         return self.format == "las" and self.layout.record_length == self.header.point_format.size
 
+    @property
+    def in_memory(self) -> bool:
+        """True if the points are held in memory (PLY), so passes over them never read the file again."""
+        return self._ply_points is not None
+
     def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[laspy.ScaleAwarePointRecord]:
         """Yield the points in file order, ``chunk_size`` at a time."""
         if chunk_size < 1:

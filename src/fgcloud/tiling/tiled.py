@@ -62,6 +62,9 @@ SPILL_DTYPE = np.dtype(
     ]
 )
 
+#: records a tile load reads and decodes at a time
+LOAD_CHUNK = 1 << 16
+
 #: Work-folder bytes a run may need per point after pass 1 (spill with a generous halo, result columns,
 #: an output): the record cache of a compressed input is made only if it fits beside them.
 LATER_BYTES_PER_POINT = 2 * SPILL_DTYPE.itemsize + 32
@@ -102,9 +105,11 @@ class SpillCodec:
         return tuple(_metres(raw[axis], self.scales[k][d], self.offsets[k][d], self.factors[k][0], self.origin[d])
                      for d, axis in enumerate("XY"))
 
-    def decode(self, raw: np.ndarray) -> np.ndarray:
-        """SPILL_DTYPE records (in global index order) as BLOCK_DTYPE, bit for bit what ``to_block`` gives."""
-        out = np.empty(len(raw), dtype=BLOCK_DTYPE)
+    def decode(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """SPILL_DTYPE records (in global index order) as BLOCK_DTYPE, bit for bit what ``to_block`` gives;
+        into ``out`` (a BLOCK_DTYPE array of the same length) when given."""
+        if out is None:
+            out = np.empty(len(raw), dtype=BLOCK_DTYPE)
         for name in BLOCK_DTYPE.names[3:]:
             out[name] = raw[name]
         # points keep their global order in a spill file, so each input's points are one slice
@@ -113,9 +118,9 @@ class SpillCodec:
         for k in range(len(self.starts)):
             a, b = edges[k], edges[k + 1]
             if b > a:
-                xyz = [_metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d],
-                               self.factors[k][min(d, 1)], self.origin[d]) for d, axis in enumerate("XYZ")]
-                out["x"][a:b], out["y"][a:b], out["z"][a:b] = xyz
+                for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
+                    _metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d], self.factors[k][min(d, 1)],
+                            self.origin[d], out=out[name][a:b])
         return out
 
 
@@ -137,18 +142,34 @@ class Tile:
     n_context: int = 0
 
     def load(self) -> tuple[np.ndarray, np.ndarray]:
-        """The tile's core and halo points, each a BLOCK_DTYPE array in global input order."""
-        core = self._decode(_read_block(self.core_path, self.n_core, SPILL_DTYPE))
-        halo = self._decode(_read_block(self.halo_path, self.n_halo, SPILL_DTYPE))
+        """The tile's core and halo points, each a BLOCK_DTYPE array in global input order.
+
+        Read and decoded LOAD_CHUNK records at a time into the result, so a load holds little more than
+        the result (43 bytes a point)."""
+        core = np.empty(self.n_core, dtype=BLOCK_DTYPE)
+        self._read_spill(self.core_path, core)
+        halo = np.empty(self.n_halo + self.n_context, dtype=BLOCK_DTYPE)
+        self._read_spill(self.halo_path, halo[: self.n_halo])
         if self.n_context:  # context indices come after every point of the cloud: appended last
-            halo = np.concatenate([halo, _read_block(self.context_path, self.n_context, BLOCK_DTYPE)])
+            with open(self.context_path, "rb") as f:
+                got = f.readinto(halo[self.n_halo :].view(np.uint8))
+            if got != self.n_context * BLOCK_DTYPE.itemsize:
+                raise OSError(f"{self.context_path}: spill file holds {got // BLOCK_DTYPE.itemsize} of its "
+                              f"{self.n_context} points (removed or truncated while the run went on)")
         return core, halo
 
-    def _decode(self, raw: np.ndarray) -> np.ndarray:
-        if len(raw) == 0:
-            return np.empty(0, dtype=BLOCK_DTYPE)
+    def _read_spill(self, path: str, out: np.ndarray) -> None:
+        if not len(out):
+            return
         assert self.codec is not None
-        return self.codec.decode(raw)
+        with open(path, "rb") as f:
+            for a in range(0, len(out), LOAD_CHUNK):
+                b = min(a + LOAD_CHUNK, len(out))
+                raw = np.fromfile(f, dtype=SPILL_DTYPE, count=b - a)
+                if len(raw) != b - a:
+                    raise OSError(f"{path}: spill file holds {a + len(raw)} of its {len(out)} points (removed or "
+                                  "truncated while the run went on)")
+                self.codec.decode(raw, out[a:b])
 
     def remove(self) -> None:
         """Delete the tile's spill files (done with it: a long run gives its disk back tile by tile)."""
@@ -157,20 +178,16 @@ class Tile:
                 Path(path).unlink(missing_ok=True)
 
 
-def _read_block(path: str, n: int, dtype: np.dtype) -> np.ndarray:
-    if n == 0:
-        return np.empty(0, dtype=dtype)
-    block = np.fromfile(path, dtype=dtype, count=n)
-    if len(block) != n:
-        raise OSError(f"{path}: spill file holds {len(block)} of its {n} points (removed or truncated while the "
-                      "run went on)")
-    return block
-
-
-def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin: float) -> np.ndarray:
+def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin: float,
+            out: np.ndarray | None = None) -> np.ndarray:
     """Raw integer coordinates as metres relative to the cloud origin: laspy's ``raw * scale + offset``
-    (``ScaledArrayView``), then the unit factor and the origin, in this order (the spill relies on it)."""
-    return (raw * np.float64(scale) + np.float64(offset)) * np.float64(factor) - np.float64(origin)
+    (``ScaledArrayView``), then the unit factor and the origin, in this order (the spill relies on it).
+    In place in ``out`` (float64) when given: the same operations, so the same bits."""
+    out = np.multiply(raw, np.float64(scale), out=out)
+    out += np.float64(offset)
+    out *= np.float64(factor)
+    out -= np.float64(origin)
+    return out
 
 
 class RecordStore:
@@ -190,6 +207,16 @@ class RecordStore:
         """True if every pass decodes the input again (a compressed input without a record cache)."""
         return self.cache_path is None and not self.cloud.direct_records
 
+    @property
+    def rereads(self) -> bool:
+        """True if every pass reads the input file again (LAS in place, or decoded again)."""
+        return self.cache_path is None and not self.cloud.in_memory
+
+    def _check_unchanged(self) -> None:
+        if _stamp(self.cloud) != self._stamp:
+            raise InputError(f"{self.cloud.name}: changed while being read (its size or modification time is not "
+                             "what it was when the run began)")
+
     def read(self, start: int, count: int) -> laspy.ScaleAwarePointRecord:
         if self.decodes:
             raise ValueError("a store that decodes its input is read in order, with chunks()")
@@ -205,18 +232,26 @@ class RecordStore:
         return self.cloud.record(array)
 
     def chunks(self, chunk: int) -> Iterator[tuple[int, laspy.ScaleAwarePointRecord]]:
-        """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time."""
+        """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time.
+
+        A pass that reads the input file again checks, before and after, that the file is the one the
+        run began with (size and modification time): a file rewritten between passes is refused, not mixed."""
+        if self.rereads:
+            self._check_unchanged()
         if self.decodes:
-            if _stamp(self.cloud) != self._stamp:
-                raise InputError(f"{self.cloud.name}: changed while being read (its size or modification time "
-                                 "is not what it was when the run began)")
             start = 0
             for records in self.cloud.chunks(chunk):
                 yield start, records
                 start += len(records)
-            return
-        for start in range(0, self.cloud.point_count, chunk):
-            yield start, self.read(start, min(chunk, self.cloud.point_count - start))
+        else:
+            for start in range(0, self.cloud.point_count, chunk):
+                yield start, self.read(start, min(chunk, self.cloud.point_count - start))
+        if self.rereads:
+            self._check_unchanged()
+
+
+def _gb(size: float) -> str:
+    return f"{size / 1e9:.1f} GB" if size >= 1e8 else f"{size / 1e6:.1f} MB"
 
 
 def _stamp(cloud: PointCloud) -> tuple[int, int] | None:
@@ -389,20 +424,22 @@ class TiledCloud:
     def _decode(self, chunk_points: int, progress: Progress | None) -> None:
         import shutil
 
-        cache_bytes = sum(c.point_count * c.header.point_format.size for c in self.clouds if not c.direct_records)
+        def needs_cache(c: PointCloud) -> bool:  # compressed, on disk, with points
+            return not c.direct_records and not c.in_memory and c.point_count > 0
+
+        cache_bytes = sum(c.point_count * c.header.point_format.size for c in self.clouds if needs_cache(c))
         free = shutil.disk_usage(self.workdir).free
         later = self.n_points * LATER_BYTES_PER_POINT
-        cached = not cache_bytes or cache_bytes + later <= free
+        cached = cache_bytes + later <= free
         if not cached:
-            for c in self.clouds:
-                if not c.direct_records:
-                    c.warnings.append(
-                        f"{c.name}: {self.workdir} has {free / 1e9:.1f} GB free, short of the {cache_bytes / 1e9:.1f} GB "
-                        f"record cache plus ~{later / 1e9:.1f} GB of spill and results: decoding the file again in "
-                        "each pass instead (slower; --tmp-dir on a larger disk avoids it)")
+            for c in filter(needs_cache, self.clouds):
+                c.warnings.append(
+                    f"{c.name}: {self.workdir} has {_gb(free)} free, short of the record cache "
+                    f"({_gb(c.point_count * c.header.point_format.size)}) plus ~{_gb(later)} of spill and results: "
+                    "decoding the file again in each pass (slower; --tmp-dir on a larger disk avoids it)")
         lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
         for k, cloud in enumerate(self.clouds):
-            cache = None if cloud.direct_records or not cached else self.workdir / f"records_{k:03d}.bin"
+            cache = self.workdir / f"records_{k:03d}.bin" if cached and needs_cache(cloud) else None
             store = RecordStore(cloud, cache)  # its stamp of the input: later passes check the file is the same
             out = open(cache, "wb") if cache is not None else None
             try:
