@@ -164,3 +164,21 @@ def test_tile_load_memory_is_the_result(tmp_path, monkeypatch):
     tracemalloc.stop()
     assert len(core) == cloud.point_count > 70_000
     assert peak < 1.1 * (core.nbytes + halo.nbytes) + 4 * 4096 * BLOCK_DTYPE.itemsize
+
+
+def test_a_file_rewritten_during_a_pass_is_named_as_changed(tmp_path):
+    """Rewritten in place while a pass decodes it: "changed while being read", not a decoder's error."""
+    src = tmp_path / "in.laz"
+    data = (shared(IGN_GRID) / "test_data_77050_627755_LA93_IGN69.laz").read_bytes()  # two LAZ chunks
+    src.write_bytes(data)
+    store = RecordStore(open_cloud(src), None)
+    chunks = store.chunks(500)
+    next(chunks)
+    with open(src, "r+b") as f:  # garbage over the second LAZ chunk, same size
+        f.seek(len(data) * 2 // 3)
+        f.write(np.random.default_rng(0).bytes(len(data) // 4))
+    st = os.stat(src)
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(Exception, match="changed while being read"):
+        for _ in chunks:
+            pass

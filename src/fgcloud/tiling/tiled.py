@@ -240,9 +240,14 @@ class RecordStore:
             self._check_unchanged()
         if self.decodes:
             start = 0
-            for records in self.cloud.chunks(chunk):
-                yield start, records
-                start += len(records)
+            try:
+                for records in self.cloud.chunks(chunk):
+                    yield start, records
+                    start += len(records)
+            except InputError:  # a file rewritten during the pass reads as corrupt: say what happened
+                if self.rereads:
+                    self._check_unchanged()
+                raise
         else:
             for start in range(0, self.cloud.point_count, chunk):
                 yield start, self.read(start, min(chunk, self.cloud.point_count - start))
