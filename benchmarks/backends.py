@@ -1,4 +1,5 @@
-"""Network backends side by side, on the same replicated file in one run: torch eager, torch.compile,
+"""Network backends side by side, on the same replicated file in one run: torch eager (FG-Conv fused by
+``nn.fused``), the torch layer unfused, torch.compile,
 onnxruntime (CPU execution provider; the export time is measured apart).
 
     python benchmarks/backends.py --points 1000000 --repeat 3 > benchmarks/results/backends_1e6.json
@@ -23,6 +24,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 BCTS = REPO.parent / "shared" / "data" / "bench" / "bcts"
 BACKENDS = {"torch-eager": {"backend": "torch", "compile": "off"},
+            "torch-layer": {"backend": "torch", "compile": "off", "fused": False},
             "torch-compile": {"backend": "torch", "compile": "on"},
             "onnxruntime": {"backend": "onnx", "compile": "off"}}
 
@@ -31,6 +33,10 @@ def one(name: str, src: str, weights: str | None, repeat: int, tile_points: int)
     from fgcloud.bench import pipeline
 
     opts = BACKENDS[name]
+    if not opts.get("fused", True):  # the FG-Conv as torch operations (before nn.fused)
+        from fgcloud.nn.layers import FGConv
+
+        FGConv.fused = False
     out = pipeline.run([Path(src)], None, ("prepare", "network", "total"), weights=weights, device="cpu",
                        tile_points=tile_points, repeat=repeat, compile=opts["compile"], backend=opts["backend"])
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

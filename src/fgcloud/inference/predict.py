@@ -186,6 +186,7 @@ def compile_first_levels(model, levels: int = 2) -> None:
         if not getattr(conv, "compiled_rows", False):
             conv._rows = torch.compile(conv._rows, dynamic=True)
             conv.compiled_rows = True
+            conv.fused = False  # what is compiled is the torch layer
             conv.inference_rows = COMPILED_ROWS
 
 

@@ -18,6 +18,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fgcloud.nn import fused
+
 #: FG-Conv rows computed at once at inference (``FGConv.forward``). 2^14 rows of a first level (K = 16) hold
 #: about 40 MB of temporaries (1.3 GB for a whole 5x10^5-point tile). Each temporary then stays under glibc's
 #: 32 MB mmap threshold and is reused from the heap instead of being mapped and page-faulted afresh: the eager
@@ -108,6 +110,11 @@ class FGConv(nn.Module):
          relative neighbour positions (N, K, 3) in radius units)
     """
 
+    #: at inference on the CPU, the compiled loop of ``nn.fused`` instead of the torch chain (the same numbers up
+    #: to float rounding; the deformed kernels and relative positions are then not returned). False on an
+    #: instance (or here, for every layer) keeps the torch layer
+    fused: bool = True
+
     def __init__(self, c_in: int, c_out: int, spec: ConvSpec) -> None:
         super().__init__()
         self.spec = spec
@@ -143,6 +150,8 @@ class FGConv(nn.Module):
         # at inference every output row depends only on its own neighbourhood (BatchNorm uses its running
         # statistics), so large levels run in blocks of rows: the (N, K, .) temporaries of a 5x10^5-point
         # tile no longer exist all at once (same numbers: tests/models/test_fgnet.py)
+        if self.fused and not self.training and _fusable(xyz, radius) and fused.supported(self):
+            return self.mlp(fused.fgconv_pre_mlp(self, xyz, feat, nbr, float(radius))), None, None
         rows = self.inference_rows
         if self.training or not rows or len(nbr) <= rows:
             return self._rows(xyz, feat, nbr, radius, slice(None))
@@ -248,6 +257,14 @@ class FGConv(nn.Module):
         q = (a_mat * w) @ b_mat.t()  # (Ns, p)
         u = b_mat @ (self.kernel_gain.bias * w)  # (p,)
         return ((corr @ q) * pk).sum(-1) + _dot(pk, u)
+
+
+def _fusable(xyz: torch.Tensor, radius) -> bool:
+    """Whether a forward can take ``nn.fused``: no gradient, float32 CPU tensors, one radius, no tracing,
+    compiling or autocast (those keep the torch layer)."""
+    return (not torch.is_grad_enabled() and xyz.device.type == "cpu" and xyz.dtype == torch.float32
+            and not (isinstance(radius, torch.Tensor) and radius.ndim) and not torch.jit.is_tracing()
+            and not torch.compiler.is_compiling() and not torch.is_autocast_enabled("cpu"))
 
 
 def _dot(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,166 @@
+"""``nn.fused``: the compiled FG-Conv gives the torch layer's numbers, and is used only where it may be."""
+
+from __future__ import annotations
+
+import laspy
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.inference.predict import compile_first_levels
+from fgcloud.models.fgnet import create_model
+from fgcloud.models.inputs import prepare, to_tensors
+from fgcloud.models.pretrained import resolve_weights
+from fgcloud.models.weights import load_model
+from fgcloud.nn import fused
+from fgcloud.nn.layers import ConvSpec, FGConv
+from fgcloud.tiling.tiled import BLOCK_DTYPE
+from tests.conftest import SAMPLE, shared
+
+runner = CliRunner()
+
+
+def sample_block(n: int | None = None) -> np.ndarray:
+    las = laspy.read(SAMPLE)
+    n = len(las.x) if n is None else n
+    block = np.zeros(n, dtype=BLOCK_DTYPE)
+    for name in ("x", "y", "z", "intensity", "return_number", "number_of_returns"):
+        block[name] = np.asarray(getattr(las, name))[:n]
+    block["index"] = np.arange(n)
+    return block
+
+
+def torch_layer(conv: FGConv, *args):
+    conv.fused = False
+    try:
+        return conv(*args)
+    finally:
+        del conv.fused  # back to the class default
+
+
+@pytest.fixture(scope="module")
+def shipped_levels():
+    """The shipped model's FG-Conv inputs at every level of the real sample (60,653 points)."""
+    model, _, _ = load_model(resolve_weights(None))
+    model.eval()
+    cfg = model.cfg
+    batch = to_tensors(prepare(sample_block(), cfg.stages, cfg.k, cfg.ratio, feature_set=cfg.feature_set, scale=300.0))
+    levels = []
+    with torch.inference_mode():
+        feat = model.stem(batch["features"])
+        for s, block in enumerate(model.encoder):
+            args = (batch["xyz"][s], block.down(feat), batch["neighbors"][s], float(batch["radius"][s]))
+            levels.append((block.conv, args))
+            feat = block(*args[:1], feat, *args[2:])[0]
+            if s < cfg.stages - 1:
+                feat = feat[batch["pool"][s]].max(dim=1).values
+    return model, batch, levels
+
+
+def test_every_level_of_the_shipped_model_matches_the_torch_layer(shipped_levels):
+    _, _, levels = shipped_levels
+    assert [len(a[2]) for _, a in levels][0] == 60_653
+    for s, (conv, args) in enumerate(levels):
+        assert fused.supported(conv)
+        with torch.inference_mode():
+            want, kernel, rel = torch_layer(conv, *args)
+            got, no_kernel, no_rel = conv(*args)
+        assert kernel is not None and no_kernel is None and no_rel is None  # the fused path ran
+        scale = float(want.abs().max())
+        assert scale > 1.0
+        assert float((got - want).abs().max()) <= 1e-5 * scale, f"level {s}"
+
+
+def test_other_sizes_and_trained_offsets_match_too():
+    """Not the shipped shapes: 8 neighbours, 12 channels in, 5 kernel points, random (non-zero) deformations."""
+    torch.manual_seed(0)
+    conv = FGConv(12, 24, ConvSpec(k=8, kernel_points=5)).eval()
+    with torch.no_grad():
+        for param in conv.parameters():
+            param.normal_(0, 0.3)
+    n = 3000
+    xyz = torch.rand(n, 3) * 10
+    feat = torch.randn(n, 12)
+    nbr = torch.cdist(xyz, xyz).topk(8, largest=False).indices
+    with torch.inference_mode():
+        want = torch_layer(conv, xyz, feat, nbr, 0.7)[0]
+        got = conv(xyz, feat, nbr, 0.7)[0]
+    assert float((got - want).abs().max()) <= 1e-5 * float(want.abs().max())
+
+
+def test_a_wrong_formula_is_caught(shipped_levels, monkeypatch):
+    """The comparison above can fail: one channel of f^b one per cent off is caught."""
+    _, _, levels = shipped_levels
+    conv, args = levels[0]
+    with torch.inference_mode():
+        want = torch_layer(conv, *args)[0]
+        real_pre = fused.fgconv_pre_mlp
+
+        def off(conv, xyz, feat, nbr, radius):
+            out = real_pre(conv, xyz, feat, nbr, radius)
+            out[:, 0] *= 1.01
+            return out
+
+        monkeypatch.setattr(fused, "fgconv_pre_mlp", off)
+        got = conv(*args)[0]
+    assert float((got - want).abs().max()) > 1e-5 * float(want.abs().max())
+
+
+def test_the_torch_layer_runs_where_the_kernel_may_not(shipped_levels):
+    _, _, levels = shipped_levels
+    conv, args = levels[1]
+    xyz, feat, nbr, radius = (a.clone() if isinstance(a, torch.Tensor) else a for a in args)  # not inference tensors
+    with torch.inference_mode():
+        assert conv(xyz, feat, nbr, radius)[1] is None
+        assert conv(xyz, feat, nbr, torch.full((len(nbr),), radius))[1] is not None  # one radius per point
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert conv(xyz, feat, nbr, radius)[1] is not None
+    with torch.no_grad():  # no gradient either: the fused kernel
+        assert conv(xyz, feat, nbr, radius)[1] is None
+    assert conv(xyz, feat, nbr, radius)[1] is not None  # gradients wanted
+    conv.train()
+    try:
+        with torch.no_grad():
+            assert conv(xyz, feat, nbr, radius)[1] is not None
+    finally:
+        conv.eval()
+    gcm_full = FGConv(4, 16, ConvSpec(k=16, gcm_mode="full")).eval()
+    assert not fused.supported(gcm_full)
+    model = create_model("fgnet-v0-small").eval()
+    compile_first_levels(model, levels=1)
+    assert model.encoder[0].conv.fused is False and model.encoder[1].conv.fused is True
+
+
+def test_whole_network_labels_agree(shipped_levels):
+    model, batch, _ = shipped_levels
+    with torch.inference_mode():
+        got = model(batch)["logits"]
+        FGConv.fused = False
+        try:
+            want = model(batch)["logits"]
+        finally:
+            FGConv.fused = True
+    agree = float((got.argmax(1) == want.argmax(1)).float().mean())
+    assert agree >= 0.9999, agree
+    assert float((got - want).abs().max()) < 1e-3
+
+
+@pytest.mark.parametrize("rel", ("als/ign/Semis_2022_0906_6665_LA93_IGN69_ok.laz", "als/nl/ahn_2386_9702.laz",
+                                 "als/dk/1km_6076_548.laz"))
+def test_segment_labels_agree_with_the_torch_layer_on_real_files(rel, tmp_path, monkeypatch):
+    src = shared(rel)
+    outs = {}
+    for name, on in (("fused", True), ("layer", False)):
+        monkeypatch.setattr(FGConv, "fused", on)
+        out = tmp_path / f"{name}.laz"
+        result = runner.invoke(app, ["segment", str(src), "-o", str(out), "--write", "extra-dim", "--probabilities",
+                                     "--compile", "off", "-q"])
+        assert result.exit_code == 0, result.output
+        outs[name] = laspy.read(out)
+    a, b = outs["fused"], outs["layer"]
+    assert len(a.points) == len(b.points) > 10_000
+    agree = (np.asarray(a["pred_class"]) == np.asarray(b["pred_class"])).mean()
+    assert agree >= 0.999, f"{rel}: {agree:.5f} of points agree"
+    assert np.abs(np.asarray(a["confidence"]) - np.asarray(b["confidence"])).max() < 1e-3
