@@ -26,7 +26,8 @@ import numpy as np
 from fgcloud.errors import OptionError
 from fgcloud.runner.signals import native
 from fgcloud.sampling.core import fps_indices, gumbel, hash_uniform, select_top
-from fgcloud.spatial.knn import knn  # noqa: F401 - the chain's neighbour search
+from fgcloud.spatial.gridknn import knn_self
+from fgcloud.spatial.knn import knn
 
 CHAIN_METHODS = ("ids", "random", "fps")
 
@@ -81,7 +82,7 @@ def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int 
     levels, neighbors, subs, pools, ups = [pts], [], [], [], []
     ident = np.arange(len(pts), dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
     for level, ratio in enumerate(ratios):
-        dist, nbr = knn(pts, pts, k)
+        dist, nbr = knn_self(pts, k)
         neighbors.append(nbr)
         m = max(1, len(pts) // ratio) if len(pts) else 0
         idx = ident
@@ -109,5 +110,5 @@ def build_chain(xyz: np.ndarray, ratios: tuple[int, ...] = (4, 4, 4, 4), k: int 
         ups.append(up)
         levels.append(nxt)
         pts = nxt
-    neighbors.append(knn(pts, pts, k)[1])
+    neighbors.append(knn_self(pts, k)[1])
     return Chain(levels, neighbors, subs, pools, ups)
