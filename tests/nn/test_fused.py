@@ -164,3 +164,28 @@ def test_segment_labels_agree_with_the_torch_layer_on_real_files(rel, tmp_path, 
     agree = (np.asarray(a["pred_class"]) == np.asarray(b["pred_class"])).mean()
     assert agree >= 0.999, f"{rel}: {agree:.5f} of points agree"
     assert np.abs(np.asarray(a["confidence"]) - np.asarray(b["confidence"])).max() < 1e-3
+
+
+def test_pooling_is_the_torch_gather_max(shipped_levels):
+    _, batch, levels = shipped_levels
+    feat = levels[1][1][1]  # the level-1 features a block gets
+    pool = batch["pool"][1]
+    with torch.inference_mode():
+        want = feat[pool].max(dim=1).values
+        got = fused.pool_max(feat, pool)
+        assert torch.equal(got, want)
+        nan = feat.clone()
+        nan[pool[3, 5], 2] = float("nan")
+        assert torch.isnan(fused.pool_max(nan, pool)[3, 2]) and torch.isnan(nan[pool].max(dim=1).values[3, 2])
+
+
+def test_compile_auto_is_off_where_the_kernel_runs():
+    from fgcloud.inference.segment import SegmentRun, wants_compile
+
+    auto = SegmentRun(compile="auto")
+    shipped = load_model(resolve_weights(None))[0]
+    assert not wants_compile(auto, "cpu", 10**8, "torch", shipped)
+    assert wants_compile(SegmentRun(compile="on"), "cpu", 10, "torch", shipped)
+    full = create_model("fgnet-v0-small", gcm_mode="full")  # an ablation the kernel does not compute
+    assert wants_compile(auto, "cpu", 10**8, "torch", full)
+    assert not wants_compile(auto, "cpu", 10**5, "torch", full)

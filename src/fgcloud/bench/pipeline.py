@@ -130,7 +130,7 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
 
             timed("prepare", prep)
             if "network" in stages:
-                out["compiled"] = wants_compile(run_cfg, dev, n, predictor.backend)
+                out["compiled"] = wants_compile(run_cfg, dev, n, predictor.backend, predictor.model)
                 t = time.perf_counter()
                 if out["compiled"]:
                     compile_first_levels(predictor.model)

@@ -808,8 +808,9 @@ def segment(
         "--batch-points", help="Run consecutive tiles as one batch up to this many points (-1: 2e6 on CUDA, "
         "off on CPU; 0: off). Same labels either way.")] = -1,
     compile_: Annotated[str, typer.Option(
-        "--compile", help="torch.compile the first two FG-Conv layers: auto (CPU, files of 2e6+ points), on, off. "
-        "~2x faster network on the CPU after a 10-40 s compile.")] = "auto",
+        "--compile", help="torch.compile the first two FG-Conv layers: on, off, or auto (off where the model's "
+        "FG-Convs run as fgcloud's compiled CPU kernel, as the shipped one's do: faster than torch.compile and no "
+        "10-40 s compile; else on for CPU files of 2e6+ points).")] = "auto",
     dim_prefix: Annotated[str, typer.Option("--dim-prefix", help="Prefix for the added dimensions' names "
                                             "(pred_class, confidence, prob_*), when the input already has them.")] = "",
     backend: BackendOpt = Backend.auto,

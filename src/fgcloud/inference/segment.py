@@ -120,11 +120,23 @@ class SegmentReport:
                 "inputs": self.inputs, "outputs": self.outputs}
 
 
-def wants_compile(run: SegmentRun, device: str, n_points: int, backend: str = "torch") -> bool:
-    """``on``; or ``auto`` on the CPU for files of at least COMPILE_AUTO_POINTS points (torch backend only)."""
+def wants_compile(run: SegmentRun, device: str, n_points: int, backend: str = "torch", model=None) -> bool:
+    """``on``; or ``auto`` on the CPU for files of at least COMPILE_AUTO_POINTS points, when the model's first
+    FG-Convs cannot take the compiled CPU kernel (``nn.fused``: faster than torch.compile here, with no compile
+    wait); torch backend only."""
     if backend != "torch":
         return False
-    return run.compile == "on" or (run.compile == "auto" and device == "cpu" and n_points >= COMPILE_AUTO_POINTS)
+    if run.compile == "on":
+        return True
+    return (run.compile == "auto" and device == "cpu" and n_points >= COMPILE_AUTO_POINTS
+            and not (model is not None and all_fused(model)))
+
+
+def all_fused(model) -> bool:
+    """Whether every FG-Conv of ``model`` runs as ``nn.fused``'s kernel at inference on the CPU."""
+    from fgcloud.nn import fused
+
+    return all(block.conv.fused and fused.supported(block.conv) for block in model.encoder)
 
 
 def load_predictor(run: SegmentRun):
@@ -134,7 +146,11 @@ def load_predictor(run: SegmentRun):
 
     device = resolve_device(run.device)
     if run.threads:
+        import numba
+
         torch.set_num_threads(run.threads)
+        # the CPU FG-Conv (nn.fused) is numba code run from this thread: its thread count is this thread's setting
+        numba.set_num_threads(min(run.threads, numba.config.NUMBA_NUM_THREADS))
     weights = resolve_weights(run.weights)
     model, class_map, state = load_network(weights, device, run.backend, run.threads)
     if run.compile == "on" and getattr(model, "backend", "torch") != "torch":
@@ -199,7 +215,7 @@ class SegmentStage(Stage):
             names = ", ".join(c.name for c in tiled.clouds)
             tiled.clouds[0].warnings.append(f"{names}: outside the model's training data: {'; '.join(reasons)}; "
                                             "labels may be poor (fine-tune on a few labelled tiles: fgcloud train --init)")
-        if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend):
+        if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend, predictor.model):
             t = time.perf_counter()
             compile_first_levels(predictor.model)
             self.timings["compile"] = time.perf_counter() - t  # lazy: the first tile pays the rest

@@ -15,7 +15,8 @@ import torch
 from torch import nn
 
 from fgcloud.errors import RegistryError
-from fgcloud.nn.layers import ConvSpec, GlobalAttention, GumbelSampler, Mlp, ResidualBlock
+from fgcloud.nn import fused as fused_ops
+from fgcloud.nn.layers import ConvSpec, FGConv, GlobalAttention, GumbelSampler, Mlp, ResidualBlock, _fusable
 
 
 @dataclass(frozen=True)
@@ -122,13 +123,14 @@ class FGNet(nn.Module):
         feat = self.stem(batch["features"])  # (N0, stem)
         tiles = batch.get("tile_offsets")  # several tiles in one batch: see models.inputs.merge_tiles
         skips, kernels = [], []
+        fusable = FGConv.fused and not self.training and _fusable(feat, 1.0)  # see nn.fused
         for s, block in enumerate(self.encoder):
             feat, kernel, rel = block(xyz[s], feat, nbr[s], radius[s] if tiles is not None else float(radius[s]))
             if kernel is not None and kernel.shape[0] == rel.shape[0]:
                 kernels.append((kernel, rel))
             skips.append(feat)
-            if s < cfg.stages - 1:
-                feat = feat[pool[s]].max(dim=1).values  # IDS level s -> s+1, max over neighbours
+            if s < cfg.stages - 1:  # IDS level s -> s+1, max over neighbours
+                feat = fused_ops.pool_max(feat, pool[s]) if fusable else feat[pool[s]].max(dim=1).values
         last_xyz = xyz[cfg.stages - 1]
         if tiles is None:
             up_feat, scene, gss_idx = self._bottleneck(last_xyz, feat, tau, generator)

@@ -62,6 +62,34 @@ def fgconv_pre_mlp(conv, xyz, feat, nbr, radius: float):
     return torch.from_numpy(out)
 
 
+def pool_max(feat, idx):
+    """``feat[idx].max(dim=1).values`` without the (M, K, C) gather: the IDS pooling at inference. torch (M, C)."""
+    import torch
+
+    from fgcloud.runner.signals import native_section
+
+    out = np.empty((len(idx), feat.shape[1]), np.float32)
+    with native_section(), _serial():
+        _pool_max(feat.detach().float().contiguous().numpy(), idx.contiguous().numpy(), out)
+    return torch.from_numpy(out)
+
+
+@njit(parallel=True, cache=True)
+def _pool_max(feat, idx, out):  # pragma: no cover - compiled
+    m, k = idx.shape
+    c = feat.shape[1]
+    for i in prange(m):
+        first = idx[i, 0]
+        for q in range(c):
+            out[i, q] = feat[first, q]
+        for j in range(1, k):
+            row = idx[i, j]
+            for q in range(c):
+                v = feat[row, q]
+                if v > out[i, q] or v != v:  # NaN propagates, as torch's max
+                    out[i, q] = v
+
+
 class _serial:
     """One parallel launch at a time when numba's threading layer cannot take concurrent ones."""
 
