@@ -21,10 +21,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
+from fgcloud._threads import split
 from fgcloud.spatial._llvm import LANES, bits_f32, scan_insert
-from fgcloud.spatial.gridsearch import _LOCK, _build, _lower, _ranges, _rect_gap2, _window
+from fgcloud.spatial.gridsearch import _lower, _rect_gap2, _window
 
 #: points per column the grid is sized for, over the bounding box. Level-0 k = 16 of 5x10^5 points, median of 3
 #: (s): BCTS 0.43 / 0.31 / 0.26 / 0.32 at 8 / 16 / 32 / 64, pykdtree 0.54; IGN 2.9x10^5 points 0.11 at 8-32, 0.13
@@ -46,118 +47,110 @@ def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     n = len(pts)
     if n < max(MIN_POINTS, 4 * k) or not np.isfinite(pts).all():
         return knn(pts, pts, k)
-    lo_hi = _ranges(pts)
-    x0, y0 = float(lo_hi[0, 0]), float(lo_hi[1, 0])
-    wx, wy = float(lo_hi[0, 1]) - x0, float(lo_hi[1, 1]) - y0
+    lo, hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
+    x0, y0 = float(lo[0]), float(lo[1])
+    wx, wy = float(hi[0]) - x0, float(hi[1]) - y0
     cell = math.sqrt(max(wx * wy, 1e-12) * POINTS_PER_COLUMN / n)
     # the area of the bounding box overstates the covered one; a line of points (wx or wy ~ 0) still
     # gets columns of ~POINTS_PER_COLUMN points along it
     cell = max(cell, max(wx, wy) * POINTS_PER_COLUMN / n, 1e-6)
     nx = int(wx / cell) + 1
     ny = int(wy / cell) + 1
-    with native_lock():
-        order, start, xs, ys, zs, _ = _build(pts, cell, x0, y0, nx, ny)
-        if k <= LANES:
-            dist, idx = _knn_kernel_vec(k, cell, order, start, xs, ys, zs, x0, y0, nx, ny)
-        else:
-            dist, idx = _knn_kernel(k, cell, order, start, xs, ys, zs, x0, y0, nx, ny)
+    order, start = _columns(pts, cell, x0, y0, nx, ny)
+    xs, ys, zs = (np.ascontiguousarray(pts[order, j]) for j in range(3))
+    dist = np.empty((n, k), np.float32)
+    idx = np.empty((n, k), np.int64)
+    kernel = _knn_kernel_vec if k <= LANES else _knn_kernel
+    split(kernel, n, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist, idx)
     return dist, idx
 
 
-class native_lock:
-    """``gridsearch``'s lock (one launch at a time on numba's workqueue layer), as a signal-safe section."""
-
-    def __enter__(self):
-        from fgcloud.runner.signals import native_section
-
-        self.section = native_section()
-        self.section.__enter__()
-        _LOCK.acquire()
-
-    def __exit__(self, *exc):
-        _LOCK.release()
-        return self.section.__exit__(*exc)
+def _columns(pts: np.ndarray, cell: float, x0: float, y0: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's order (points by column, then z) and each column's first position ((nx * ny + 1,))."""
+    ix = np.minimum(np.floor((pts[:, 0].astype(np.float64) - x0) / cell).astype(np.int64), nx - 1)
+    iy = np.minimum(np.floor((pts[:, 1].astype(np.float64) - y0) / cell).astype(np.int64), ny - 1)
+    col = ix * ny + iy
+    bits = pts[:, 2].view(np.uint32)
+    zkey = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))  # orders as z does
+    order = np.argsort((col.astype(np.uint64) << np.uint64(32)) | zkey.astype(np.uint64))
+    start = np.zeros(nx * ny + 1, np.int64)
+    np.cumsum(np.bincount(col, minlength=nx * ny), out=start[1:])
+    return order, start
 
 
-@njit(parallel=True, cache=True)
-def _knn_kernel(k, cell, order, start, xs, ys, zs, x0, y0, nx, ny):  # pragma: no cover - compiled
-    m = len(order)
-    dist = np.empty((m, k), np.float32)
-    idx = np.empty((m, k), np.int64)
+@njit(nogil=True, cache=True)
+def _knn_kernel(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist, idx):  # pragma: no cover - compiled
+    """Queries at grid positions lo..hi (rows of ``dist`` / ``idx`` by point index): the scalar insertion."""
     margin = 1e-6 * (cell + 1.0)
-    n_chunks = (m + 1023) // 1024
-    for ch in prange(n_chunks):
-        bd = np.empty(k, np.float32)
-        bi = np.empty(k, np.int64)
-        prev_kth = -1.0  # k-th neighbour distance of the previous query
-        px = py = pz = 0.0
-        for p in range(ch * 1024, min(m, (ch + 1) * 1024)):  # queries in column order: neighbours share columns
-            me = order[p]
-            qx, qy, qz = xs[p], ys[p], zs[p]
-            fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
-            cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
-            cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
-            # the previous query's k neighbours lie within prev_kth + |q - prev| of this one: a first bound
-            # (widened for float32 rounding), so the scan skips far candidates from the start
-            start_bound = np.inf
-            if prev_kth >= 0.0:
-                reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
-                start_bound = reach * reach
-            for _attempt in range(2):
-                held = 0
-                ring = 0
-                while True:
-                    bound = start_bound if held < k else np.float64(bd[k - 1])
-                    for ix in range(cx - ring, cx + ring + 1):
-                        step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
-                        for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
-                            a, b, zmax = _window(ix, iy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
-                            for q in range(a, b):
-                                if zs[q] > zmax:
-                                    break
-                                dx = xs[q] - qx
-                                dy = ys[q] - qy
-                                dz = zs[q] - qz
-                                d2 = (dx * dx + dy * dy) + dz * dz
-                                j = order[q]
-                                if held < k:
-                                    if d2 > start_bound:
-                                        continue
-                                elif d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bi[k - 1]):
+    bd = np.empty(k, np.float32)
+    bi = np.empty(k, np.int64)
+    prev_kth = -1.0  # k-th neighbour distance of the previous query
+    px = py = pz = 0.0
+    for p in range(lo, hi):  # queries in column order: neighbours share columns
+        me = order[p]
+        qx, qy, qz = xs[p], ys[p], zs[p]
+        fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
+        cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
+        cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+        # the previous query's k neighbours lie within prev_kth + |q - prev| of this one: a first bound
+        # (widened for float32 rounding), so the scan skips far candidates from the start
+        start_bound = np.inf
+        if prev_kth >= 0.0:
+            reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
+            start_bound = reach * reach
+        for _attempt in range(2):
+            held = 0
+            ring = 0
+            while True:
+                bound = start_bound if held < k else np.float64(bd[k - 1])
+                for ix in range(cx - ring, cx + ring + 1):
+                    step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
+                    for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
+                        a, b, zmax = _window(ix, iy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                        for q in range(a, b):
+                            if zs[q] > zmax:
+                                break
+                            dx = xs[q] - qx
+                            dy = ys[q] - qy
+                            dz = zs[q] - qz
+                            d2 = (dx * dx + dy * dy) + dz * dz
+                            j = order[q]
+                            if held < k:
+                                if d2 > start_bound:
                                     continue
-                                t = held if held < k else k - 1
-                                while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bi[t - 1] > j)):
-                                    bd[t] = bd[t - 1]
-                                    bi[t] = bi[t - 1]
-                                    t -= 1
-                                bd[t] = d2
-                                bi[t] = j
-                                if held < k:
-                                    held += 1
-                            if held == k:
-                                bound = np.float64(bd[k - 1])
-                    # every point not scanned lies outside the square of columns cx +- ring, cy +- ring
-                    if cx - ring <= 0 and cy - ring <= 0 and cx + ring >= nx - 1 and cy + ring >= ny - 1:
-                        break
-                    if held == k:
-                        gap = min(fx - (x0 + (cx - ring) * cell), x0 + (cx + ring + 1) * cell - fx,
-                                  fy - (y0 + (cy - ring) * cell), y0 + (cy + ring + 1) * cell - fy) - margin
-                        if gap > 0 and gap * gap > np.float64(bd[k - 1]):
-                            break
-                    ring += 1
-                if held == k or start_bound == np.inf:
+                            elif d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bi[k - 1]):
+                                continue
+                            t = held if held < k else k - 1
+                            while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bi[t - 1] > j)):
+                                bd[t] = bd[t - 1]
+                                bi[t] = bi[t - 1]
+                                t -= 1
+                            bd[t] = d2
+                            bi[t] = j
+                            if held < k:
+                                held += 1
+                        if held == k:
+                            bound = np.float64(bd[k - 1])
+                # every point not scanned lies outside the square of columns cx +- ring, cy +- ring
+                if cx - ring <= 0 and cy - ring <= 0 and cx + ring >= nx - 1 and cy + ring >= ny - 1:
                     break
-                start_bound = np.inf  # the first bound was too tight (rounding): scan again without it
-            for t in range(held, k):  # fewer than k points in all
-                bd[t] = bd[held - 1]
-                bi[t] = bi[held - 1]
-            prev_kth = math.sqrt(np.float64(bd[k - 1])) if held == k else -1.0
-            px, py, pz = fx, fy, fz
-            for t in range(k):
-                dist[me, t] = math.sqrt(bd[t])
-                idx[me, t] = bi[t]
-    return dist, idx
-
+                if held == k:
+                    gap = min(fx - (x0 + (cx - ring) * cell), x0 + (cx + ring + 1) * cell - fx,
+                              fy - (y0 + (cy - ring) * cell), y0 + (cy + ring + 1) * cell - fy) - margin
+                    if gap > 0 and gap * gap > np.float64(bd[k - 1]):
+                        break
+                ring += 1
+            if held == k or start_bound == np.inf:
+                break
+            start_bound = np.inf  # the first bound was too tight (rounding): scan again without it
+        for t in range(held, k):  # fewer than k points in all
+            bd[t] = bd[held - 1]
+            bi[t] = bi[held - 1]
+        prev_kth = math.sqrt(np.float64(bd[k - 1])) if held == k else -1.0
+        px, py, pz = fx, fy, fz
+        for t in range(k):
+            dist[me, t] = math.sqrt(bd[t])
+            idx[me, t] = bi[t]
 
 
 @njit(cache=True)
@@ -172,79 +165,73 @@ def _upper(zs, a, b, z):  # pragma: no cover - compiled
     return a
 
 
-@njit(parallel=True, cache=True)
-def _knn_kernel_vec(k, cell, order, start, xs, ys, zs, x0, y0, nx, ny):  # pragma: no cover - compiled
+@njit(nogil=True, cache=True)
+def _knn_kernel_vec(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist, idx):  # pragma: no cover
     """``_knn_kernel`` for k <= LANES with the vector buffer of ``_llvm.scan_insert``: keys
     ``bits(d2) << 32 | storage position``, so ties go to the lower position in the grid's order."""
-    m = len(order)
-    dist = np.empty((m, k), np.float32)
-    idx = np.empty((m, k), np.int64)
     margin = 1e-6 * (cell + 1.0)
-    pos = np.arange(m).astype(np.uint32)
+    pos = np.arange(len(order)).astype(np.uint32)
     empty = np.uint64(0xFFFFFFFFFFFFFFFF)
-    n_chunks = (m + 1023) // 1024
-    for ch in prange(n_chunks):
-        keys = np.empty(LANES, np.uint64)
-        prev_kth = -1.0
-        px = py = pz = 0.0
-        for p in range(ch * 1024, min(m, (ch + 1) * 1024)):
-            me = order[p]
-            qx, qy, qz = xs[p], ys[p], zs[p]
-            fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
-            cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
-            cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
-            start_bound = np.inf
-            if prev_kth >= 0.0:
-                reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
-                start_bound = reach * reach
-            for _attempt in range(2):
-                keys[:] = empty
-                bound = start_bound
-                ring = 0
-                while True:
-                    for ix in range(cx - ring, cx + ring + 1):
-                        if ix < 0 or ix >= nx:
+    keys = np.empty(LANES, np.uint64)
+    prev_kth = -1.0
+    px = py = pz = 0.0
+    for p in range(lo, hi):
+        me = order[p]
+        qx, qy, qz = xs[p], ys[p], zs[p]
+        fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
+        cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
+        cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+        start_bound = np.inf
+        if prev_kth >= 0.0:
+            reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
+            start_bound = reach * reach
+        for _attempt in range(2):
+            keys[:] = empty
+            bound = start_bound
+            ring = 0
+            while True:
+                for ix in range(cx - ring, cx + ring + 1):
+                    if ix < 0 or ix >= nx:
+                        continue
+                    gx = _rect_gap2(fx, x0 + ix * cell, x0 + (ix + 1) * cell)
+                    step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
+                    for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
+                        if iy < 0 or iy >= ny:
                             continue
-                        gx = _rect_gap2(fx, x0 + ix * cell, x0 + (ix + 1) * cell)
-                        step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
-                        for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
-                            if iy < 0 or iy >= ny:
-                                continue
-                            g2 = gx + _rect_gap2(fy, y0 + iy * cell, y0 + (iy + 1) * cell)
-                            gap = max(math.sqrt(g2) - margin, 0.0)
-                            if gap * gap > bound:
-                                continue
-                            c = ix * ny + iy
-                            a = start[c]
-                            b = start[c + 1]
-                            if a == b:
-                                continue
-                            if bound < np.inf:
-                                half = math.sqrt(max(bound - gap * gap, 0.0)) + margin
-                                e = _upper(zs, a, b, fz + half)
-                                a = _lower(zs, a, e, fz - half)
-                                b = e
-                            scan_insert(keys, xs, ys, zs, pos, a, b, -1, qx, qy, qz)
-                            if keys[k - 1] != empty:
-                                bound = min(bound, np.float64(bits_f32(np.uint32(keys[k - 1] >> np.uint64(32)))))
-                    if cx - ring <= 0 and cy - ring <= 0 and cx + ring >= nx - 1 and cy + ring >= ny - 1:
-                        break
-                    if keys[k - 1] != empty:
-                        gap = min(fx - (x0 + (cx - ring) * cell), x0 + (cx + ring + 1) * cell - fx,
-                                  fy - (y0 + (cy - ring) * cell), y0 + (cy + ring + 1) * cell - fy) - margin
-                        if gap > 0 and gap * gap > bound:
-                            break
-                    ring += 1
-                if keys[k - 1] != empty or start_bound == np.inf:
+                        g2 = gx + _rect_gap2(fy, y0 + iy * cell, y0 + (iy + 1) * cell)
+                        gap = max(math.sqrt(g2) - margin, 0.0)
+                        if gap * gap > bound:
+                            continue
+                        c = ix * ny + iy
+                        a = start[c]
+                        b = start[c + 1]
+                        if a == b:
+                            continue
+                        if bound < np.inf:
+                            half = math.sqrt(max(bound - gap * gap, 0.0)) + margin
+                            e = _upper(zs, a, b, fz + half)
+                            a = _lower(zs, a, e, fz - half)
+                            b = e
+                        scan_insert(keys, xs, ys, zs, pos, a, b, -1, qx, qy, qz)
+                        if keys[k - 1] != empty:
+                            bound = min(bound, np.float64(bits_f32(np.uint32(keys[k - 1] >> np.uint64(32)))))
+                if cx - ring <= 0 and cy - ring <= 0 and cx + ring >= nx - 1 and cy + ring >= ny - 1:
                     break
-                start_bound = np.inf  # the first bound was too tight (rounding): scan again without it
-            held = k
-            while keys[held - 1] == empty:
-                held -= 1
-            for t in range(k):
-                key = keys[min(t, held - 1)]
-                dist[me, t] = math.sqrt(bits_f32(np.uint32(key >> np.uint64(32))))
-                idx[me, t] = order[np.int64(key & np.uint64(0xFFFFFFFF))]
-            prev_kth = np.float64(dist[me, k - 1]) if held == k else -1.0
-            px, py, pz = fx, fy, fz
-    return dist, idx
+                if keys[k - 1] != empty:
+                    gap = min(fx - (x0 + (cx - ring) * cell), x0 + (cx + ring + 1) * cell - fx,
+                              fy - (y0 + (cy - ring) * cell), y0 + (cy + ring + 1) * cell - fy) - margin
+                    if gap > 0 and gap * gap > bound:
+                        break
+                ring += 1
+            if keys[k - 1] != empty or start_bound == np.inf:
+                break
+            start_bound = np.inf  # the first bound was too tight (rounding): scan again without it
+        held = k
+        while keys[held - 1] == empty:
+            held -= 1
+        for t in range(k):
+            key = keys[min(t, held - 1)]
+            dist[me, t] = math.sqrt(bits_f32(np.uint32(key >> np.uint64(32))))
+            idx[me, t] = order[np.int64(key & np.uint64(0xFFFFFFFF))]
+        prev_kth = np.float64(dist[me, k - 1]) if held == k else -1.0
+        px, py, pz = fx, fy, fz
