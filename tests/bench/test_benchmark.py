@@ -74,3 +74,11 @@ def test_memory_sampling_sees_children_started_by_any_thread():
         assert len(children(proc.pid)) == 1
     finally:
         proc.wait()
+
+
+def test_every_stage_runs_more_than_once():
+    """The default run (all stages, --repeat 3) used to stop at the second write: its file was already there."""
+    res = runner.invoke(app, ["benchmark", "--input", str(SAMPLE), "--repeat", "2", "--json", "--compile", "off"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert all(len(doc["runs"][stage]) == 2 for stage in ("read", "prepare", "network", "write", "total"))

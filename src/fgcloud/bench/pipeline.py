@@ -152,7 +152,7 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
             chunks = list(cloud.chunks())
 
             def write():
-                with write_cloud(Path(tmp) / "w.laz", output_header(cloud), "laz") as sink:
+                with write_cloud(Path(tmp) / "w.laz", output_header(cloud), "laz", force=True) as sink:  # each repeat
                     for c in chunks:
                         sink.write_points(c)
 

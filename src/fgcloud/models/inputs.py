@@ -96,16 +96,26 @@ def point_features(block: np.ndarray, feature_set: str = "v1", neighbors: np.nda
     cx = np.floor(block["x"] / HAG_CELL).astype(np.int64)
     cy = np.floor(block["y"] / HAG_CELL).astype(np.int64)
     key = (cx - cx.min()) * (cy.max() - cy.min() + 1) + (cy - cy.min())
-    _, inv = np.unique(key, return_inverse=True)
-    zmin = np.full(inv.max() + 1, np.inf)
-    np.minimum.at(zmin, inv, z)
-    out[:, 3] = ((z - zmin[inv]) / HAG_CELL).astype(np.float32)
+    if key.max() >= 4 * n:  # a sparse spread of cells (outliers far away): number the occupied ones
+        key = np.unique(key, return_inverse=True)[1].reshape(-1)
+    zmin = _cell_min(key, z, int(key.max()) + 1)
+    out[:, 3] = ((z - zmin[key]) / HAG_CELL).astype(np.float32)
     if feature_set == "v1":
         out[:, 4] = ((z - np.percentile(z, 1)) / 50.0).astype(np.float32)
         return out
     if neighbors is None:
         raise ValueError("feature set v2 needs the level-0 neighbours")
     out[:, 4:] = _eigen_features(block, neighbors)
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _cell_min(key, z, cells):  # pragma: no cover - compiled
+    """The minimum of ``z`` in each cell of ``key`` (cells without points: inf). (cells,) float64."""
+    out = np.full(cells, np.inf)
+    for i in range(len(key)):
+        if z[i] < out[key[i]]:
+            out[key[i]] = z[i]
     return out
 
 

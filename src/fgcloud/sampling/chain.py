@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from fgcloud.errors import OptionError
 from fgcloud.runner.signals import native
@@ -56,14 +57,25 @@ def nearest_kept(nbr: np.ndarray, sub: np.ndarray, kept: np.ndarray, pts: np.nda
     """
     where = np.full(len(pts), -1, dtype=np.int64)
     where[sub] = np.arange(len(sub))
-    pos = where[nbr]  # (n, k), -1 for points not kept
-    hit = pos >= 0
-    first = hit.argmax(axis=1)
-    up = pos[np.arange(len(pts)), first]
-    miss = ~hit.any(axis=1)
+    up = _first_kept(np.ascontiguousarray(nbr, dtype=np.int64), where)  # -1: no kept point in the row
+    miss = up < 0
     if miss.any():
         up[miss] = knn(kept, pts[miss], 1)[1][:, 0]
     return up
+
+
+@njit(nogil=True, cache=True)
+def _first_kept(nbr, where):  # pragma: no cover - compiled
+    """For each row of ``nbr``, ``where`` of its first entry with ``where >= 0`` (-1 when none). (n,) int64."""
+    n, k = nbr.shape
+    out = np.full(n, -1, np.int64)
+    for i in range(n):
+        for j in range(k):
+            w = where[nbr[i, j]]
+            if w >= 0:
+                out[i] = w
+                break
+    return out
 
 
 @native
