@@ -144,9 +144,16 @@ class FGNet(nn.Module):
         dec = up_feat
         stage_logits: list[torch.Tensor] = [None] * cfg.stages  # type: ignore[list-item]
         for i, level in enumerate(reversed(range(cfg.stages))):
-            if level < cfg.stages - 1:
-                up_feat = dec[up[level]]
-            dec = self.decoder[i](torch.cat([up_feat, skips[level]], dim=-1))
+            folded = self.decoder[i].folded(dec) if fusable and level < cfg.stages - 1 else None
+            if folded is not None:  # the coarse half of the (folded) Linear on the coarse rows, then up-sampled
+                weight, shift = folded
+                c = dec.shape[1]
+                pre = (dec @ weight[:, :c].t()).index_select(0, up[level]) + torch.addmm(shift, skips[level], weight[:, c:].t())
+                dec = torch.nn.functional.leaky_relu(pre, self.decoder[i][2].negative_slope)
+            else:
+                if level < cfg.stages - 1:
+                    up_feat = dec[up[level]]
+                dec = self.decoder[i](torch.cat([up_feat, skips[level]], dim=-1))
             stage_logits[level] = self.heads[i](dec)
         # fuse every stage's prediction, up-sampled to full resolution (nearest, through the pyramid)
         to_full = []

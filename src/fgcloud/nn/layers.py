@@ -71,7 +71,23 @@ class Mlp(nn.Sequential):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
-        return super().forward(x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
+        flat = x.reshape(-1, shape[-1])
+        folded = self.folded(flat)
+        if folded is None:
+            return super().forward(flat).reshape(*shape[:-1], -1)
+        weight, shift = folded
+        return F.leaky_relu(torch.addmm(shift, flat, weight.t()), self[2].negative_slope).reshape(*shape[:-1], -1)
+
+    def folded(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Linear + BatchNorm as one affine map (weight (out, in), shift (out,)) where the fused CPU inference
+        path runs (``_fusable``; BatchNorm then applies its running statistics, a per-channel affine map), else None."""
+        if self.training or len(self) != 3 or not FGConv.fused or not _fusable(x, 1.0):
+            return None
+        lin, bn = self[0], self[1]
+        if not isinstance(bn, nn.BatchNorm1d) or bn.running_var is None or bn.weight is None:
+            return None
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        return lin.weight * scale[:, None], bn.bias - bn.running_mean * scale
 
 
 def kernel_points(n: int) -> torch.Tensor:
