@@ -189,3 +189,29 @@ def test_compile_auto_is_off_where_the_kernel_runs():
     full = create_model("fgnet-v0-small", gcm_mode="full")  # an ablation the kernel does not compute
     assert wants_compile(auto, "cpu", 10**8, "torch", full)
     assert not wants_compile(auto, "cpu", 10**5, "torch", full)
+
+
+def test_folded_batchnorm_is_the_same_affine_map():
+    from fgcloud.nn.layers import Mlp
+
+    torch.manual_seed(1)
+    mlp = Mlp(12, 20)
+    mlp.train()
+    for _ in range(5):  # running statistics that are not the initial ones
+        mlp(torch.randn(256, 12) * 3 + 1)
+    mlp.eval()
+    x = torch.randn(1000, 12)
+    with torch.inference_mode():
+        assert mlp.folded(x) is not None
+        got = mlp(x)
+        FGConv.fused = False
+        try:
+            assert mlp.folded(x) is None
+            want = mlp(x)
+        finally:
+            FGConv.fused = True
+    assert float((got - want).abs().max()) <= 1e-5 * float(want.abs().max())
+    assert mlp.folded(x) is None  # gradients wanted
+    mlp.train()
+    with torch.no_grad():
+        assert mlp.folded(x) is None  # training: batch statistics
