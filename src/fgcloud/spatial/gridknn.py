@@ -78,6 +78,24 @@ def _columns(pts: np.ndarray, cell: float, x0: float, y0: float, nx: int, ny: in
     return order, start
 
 
+@njit(inline="always", cache=True)
+def _query_setup(p, order, xs, ys, zs, cell, x0, y0, nx, ny, prev_kth, px, py, pz, margin):  # pragma: no cover
+    """The query at grid position p: its index, float32 and float64 coordinates, column, and first bound.
+
+    The previous query's k neighbours lie within prev_kth + |q - prev| of this one: a first bound (widened for
+    float32 rounding), so the scan skips far candidates from the start (inf when there is none).
+    """
+    qx, qy, qz = xs[p], ys[p], zs[p]
+    fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
+    cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
+    cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+    start_bound = np.inf
+    if prev_kth >= 0.0:
+        reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
+        start_bound = reach * reach
+    return order[p], qx, qy, qz, fx, fy, fz, cx, cy, start_bound
+
+
 @njit(nogil=True, cache=True)
 def _knn_kernel(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist, idx):  # pragma: no cover - compiled
     """Queries at grid positions lo..hi (rows of ``dist`` / ``idx`` by point index): the scalar insertion."""
@@ -87,17 +105,8 @@ def _knn_kernel(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist,
     prev_kth = -1.0  # k-th neighbour distance of the previous query
     px = py = pz = 0.0
     for p in range(lo, hi):  # queries in column order: neighbours share columns
-        me = order[p]
-        qx, qy, qz = xs[p], ys[p], zs[p]
-        fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
-        cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
-        cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
-        # the previous query's k neighbours lie within prev_kth + |q - prev| of this one: a first bound
-        # (widened for float32 rounding), so the scan skips far candidates from the start
-        start_bound = np.inf
-        if prev_kth >= 0.0:
-            reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
-            start_bound = reach * reach
+        me, qx, qy, qz, fx, fy, fz, cx, cy, start_bound = _query_setup(p, order, xs, ys, zs, cell, x0, y0, nx, ny,
+                                                                       prev_kth, px, py, pz, margin)
         for _attempt in range(2):
             held = 0
             ring = 0
@@ -176,15 +185,8 @@ def _knn_kernel_vec(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, d
     prev_kth = -1.0
     px = py = pz = 0.0
     for p in range(lo, hi):
-        me = order[p]
-        qx, qy, qz = xs[p], ys[p], zs[p]
-        fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
-        cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
-        cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
-        start_bound = np.inf
-        if prev_kth >= 0.0:
-            reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
-            start_bound = reach * reach
+        me, qx, qy, qz, fx, fy, fz, cx, cy, start_bound = _query_setup(p, order, xs, ys, zs, cell, x0, y0, nx, ny,
+                                                                       prev_kth, px, py, pz, margin)
         for _attempt in range(2):
             keys[:] = empty
             bound = start_bound
