@@ -215,3 +215,37 @@ def test_folded_batchnorm_is_the_same_affine_map():
     mlp.train()
     with torch.no_grad():
         assert mlp.folded(x) is None  # training: batch statistics
+
+
+def test_overflowing_activations_are_an_error_not_labels(tmp_path):
+    """A dense 15 m roof (~670 pt/m2) in 2 km of sparse ground: the tile's median radius is centimetres, the
+    ground points' neighbours are ~100 m away, and the activations overflow float32 (with the torch layer
+    too). The fused kernel must not crash on it (it raised ZeroDivisionError), and no label may come from NaN."""
+    rng = np.random.default_rng(2)
+    n = 150_000
+    roof = np.c_[600000 + rng.random((n, 2)) * 15, np.full(n, 112.0)]
+    roof[:, 1] += 6000000 - 600000 + 500
+    ground = np.c_[600000 + rng.random(3000) * 2000, 6000000 + rng.random(3000) * 2000, 100 + rng.random(3000)]
+    xyz = np.r_[roof, ground]
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales, header.offsets = np.full(3, 0.001), xyz.min(axis=0)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.intensity = rng.integers(0, 1000, len(xyz))
+    src, out = tmp_path / "roof.las", tmp_path / "out.las"
+    las.write(src)
+    result = runner.invoke(app, ["segment", str(src), "-o", str(out), "-q"])
+    assert result.exit_code == 2, result.output
+    assert "network's output is not finite" in result.output and str(src) in result.output
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["roof.las"]
+
+
+def test_the_kernel_gives_non_finite_rows_instead_of_raising():
+    conv = FGConv(4, 16, ConvSpec(k=16)).eval()
+    xyz = torch.rand(3000, 3)
+    feat = torch.randn(3000, 4)
+    feat[5] = 3e38  # squares overflow to inf
+    nbr = torch.cdist(xyz, xyz).topk(16, largest=False).indices
+    with torch.inference_mode():
+        out = fused.fgconv_pre_mlp(conv, xyz, feat, nbr, 0.1)
+    assert not bool(torch.isfinite(out).all()) and bool(torch.isfinite(out[nbr[:, 0] != 5]).any())

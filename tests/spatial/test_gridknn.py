@@ -84,3 +84,26 @@ def test_small_or_non_finite_sets_take_the_kdtree(monkeypatch):
     big[7, 2] = np.nan
     knn_self(big, 16)
     assert calls == []
+
+
+def test_a_dense_patch_in_an_empty_box_gets_a_grid_that_fits_it(monkeypatch):
+    """A review found 80k points of a flat 1 m2 patch plus 4 points over 10 km in one column: 9.7 s vs pykdtree's
+    0.09. The kernel must only ever run on a grid whose columns are about as full as planned."""
+    rng = np.random.default_rng(1)
+    seen = []
+    real_split = gridknn.split
+
+    def spy(kernel, n, k, cell, order, start, *rest):
+        seen.append(float((np.diff(start).astype(np.float64) ** 2).sum()) / n)
+        return real_split(kernel, n, k, cell, order, start, *rest)
+
+    monkeypatch.setattr(gridknn, "split", spy)
+    patch = np.c_[rng.random((80_000, 2)), np.zeros(80_000)]
+    far = np.c_[rng.random((4, 2)) * 10_000, np.zeros(4)]
+    roof = np.c_[rng.random((50_000, 2)) * 10, np.full(50_000, 12.0)]
+    ground = np.c_[rng.random((500, 2)) * 2000, rng.random(500)]
+    for pts in (np.r_[patch, far], np.r_[roof, ground]):
+        assert_same_as_kdtree(pts.astype(np.float32), 16)
+    assert all(s <= gridknn.CROWDED * gridknn.POINTS_PER_COLUMN for s in seen), seen
+    huge = np.random.default_rng(2).random((5000, 3)).astype(np.float32) * 3e38  # differences overflow float32
+    np.testing.assert_array_equal(knn_self(huge, 16)[0], knn(huge, huge, 16)[0])

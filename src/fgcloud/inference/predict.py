@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgcloud.classes import DEFAULT_CLASS_MAP, ClassMap  # noqa: F401 - re-exported
-from fgcloud.errors import OptionError
+from fgcloud.errors import InputError, OptionError
 from fgcloud.models.inputs import Prepared, prepare
 from fgcloud.tiling.tiled import Tile
 
@@ -54,11 +54,14 @@ class Predictor:
     dtm: object | None = None
     #: the SMRF parameters the model was trained with (``GroundConfig.to_dict()``; {} = defaults)
     ground: dict = field(default_factory=dict)
+    #: the input file(s) the tiles come from, for error messages (set by ``attach``)
+    source: str = "the input"
 
     def attach(self, tiled, progress=None) -> float:
         """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
         features use one. Returns the seconds the DTM took."""
         self.intensity_scale = tiled.intensity_scale()
+        self.source = ", ".join(c.name for c in tiled.clouds)
         self.dtm = None
         if not self.needs_dtm:
             return 0.0
@@ -109,7 +112,7 @@ class Predictor:
             return probs
         batch = to_tensors(prepared, self.device)
         with torch.inference_mode():
-            probs = torch.softmax(self._logits(batch)[:n_core].float(), dim=1).cpu().numpy()
+            probs = torch.softmax(self._checked(self._logits(batch))[:n_core].float(), dim=1).cpu().numpy()
         self.timings["network"] += time.perf_counter() - t
         return probs
 
@@ -130,6 +133,19 @@ class Predictor:
             self.timings["autocast_fallbacks"] = self.timings.get("autocast_fallbacks", 0) + 1
         return self.model(batch)["logits"]
 
+    def _checked(self, logits):
+        """``logits``, or a one-line error when any is not finite: a point is never labelled from NaN or inf
+        (activations that overflow float32 on an input far outside the training data, e.g. a large flat roof
+        scanned at hundreds of points per m2; the onnx backend checks the same)."""
+        import torch
+
+        bad = ~torch.isfinite(logits).all(dim=1)
+        if bool(bad.any()):
+            raise InputError(f"{self.source}: the network's output is not finite on {int(bad.sum()):,} of "
+                             f"{len(logits):,} points of a tile (activations overflow on this input: it is far "
+                             "outside what the model was trained on); nothing was written")
+        return logits
+
     def run_many(self, items: list[tuple[Prepared, int]]) -> list[np.ndarray]:
         """``run`` for several prepared tiles in one forward pass (``merge_tiles``)."""
         import torch
@@ -144,7 +160,7 @@ class Predictor:
         merged = merge_tiles([items[i][0] for i in live])
         batch = to_tensors(merged, self.device)
         with torch.inference_mode():
-            logits = self._logits(batch)
+            logits = self._checked(self._logits(batch))
             starts = merged.tile_offsets[0]
             for j, i in enumerate(live):
                 rows = logits[int(starts[j]) : int(starts[j]) + items[i][1]]

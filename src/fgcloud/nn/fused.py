@@ -81,7 +81,7 @@ def _pool_max(lo, hi, feat, idx, out):  # pragma: no cover - compiled
                     out[i, q] = v
 
 
-@njit(nogil=True, fastmath=True, cache=True)
+@njit(nogil=True, fastmath=True, error_model="numpy", cache=True)
 def _kernel(lo, hi, xyz, feat, nbr, inv_r, w1, b1, kern, gain_a, gain_b, bx, feat_b, w2, inv_s2, out):  # pragma: no cover
     k = nbr.shape[1]
     c = feat.shape[1]
@@ -207,7 +207,7 @@ def _kernel(lo, hi, xyz, feat, nbr, inv_r, w1, b1, kern, gain_a, gain_b, bx, fea
             out[i, 2 * p + q] = h + a * h
 
 
-@njit(inline="always", fastmath=True)
+@njit(inline="always", fastmath=True, error_model="numpy")
 def _softmax(x, k):  # pragma: no cover - compiled
     top = x[0]
     for j in range(1, k):

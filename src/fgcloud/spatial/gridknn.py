@@ -7,7 +7,9 @@ bucketed into square x-y columns sized for ``POINTS_PER_COLUMN`` points each and
 each column (``gridsearch._build``). A query scans rings of columns around its own, outwards; in
 each column only the z-slice that the current k-th distance allows (a binary search); it stops
 when the k-th distance is no farther than the nearest column not yet scanned. Queries run in the
-grid's order, and each starts from a bound given by the previous one's k-th distance.
+grid's order, and each starts from a bound given by the previous one's k-th distance. Where the
+points see columns far fuller than planned (a dense patch in a large, mostly empty box), the grid is re-cut
+once for the patch, and where that grid would be too large the k-d tree answers instead.
 
 For k <= 16 the k best are held in the vector buffer of ``_llvm.scan_insert`` keyed by
 (squared float32 distance, position in the grid's order); larger k take a scalar insertion keyed
@@ -33,6 +35,12 @@ from fgcloud.spatial.gridsearch import _lower, _rect_gap2, _window
 POINTS_PER_COLUMN = 32
 #: below this many points the k-d tree is used (building a grid costs more than it saves)
 MIN_POINTS = 2048
+#: a grid whose points see columns this many times fuller than planned is re-cut once, then left to the k-d tree
+CROWDED = 8
+#: columns a grid may have per point (memory of the column starts)
+MAX_COLUMNS_PER_POINT = 4
+#: coordinate extents from which float32 differences may overflow: the k-d tree
+MAX_EXTENT = 1e18
 
 
 def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -48,15 +56,30 @@ def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     if n < max(MIN_POINTS, 4 * k) or not np.isfinite(pts).all():
         return knn(pts, pts, k)
     lo, hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
+    if (hi - lo).max() > MAX_EXTENT:  # differences would overflow float32
+        return knn(pts, pts, k)
     x0, y0 = float(lo[0]), float(lo[1])
     wx, wy = float(hi[0]) - x0, float(hi[1]) - y0
     cell = math.sqrt(max(wx * wy, 1e-12) * POINTS_PER_COLUMN / n)
     # the area of the bounding box overstates the covered one; a line of points (wx or wy ~ 0) still
     # gets columns of ~POINTS_PER_COLUMN points along it
     cell = max(cell, max(wx, wy) * POINTS_PER_COLUMN / n, 1e-6)
-    nx = int(wx / cell) + 1
-    ny = int(wy / cell) + 1
-    order, start = _columns(pts, cell, x0, y0, nx, ny)
+    for attempt in range(2):
+        nx = int(wx / cell) + 1
+        ny = int(wy / cell) + 1
+        if nx * ny > MAX_COLUMNS_PER_POINT * n:
+            return knn(pts, pts, k)
+        order, start = _columns(pts, cell, x0, y0, nx, ny)
+        # the column size a point sees, on average: ~POINTS_PER_COLUMN where the points cover the box; a dense
+        # patch in a large, mostly empty box (a roof in sparse ground) lands in a few columns, where a query would
+        # scan thousands of candidates (and flat ones the z-slice cannot prune): cells sized for the patch, or
+        # the k-d tree when that grid would be too large
+        seen = float((np.diff(start).astype(np.float64) ** 2).sum()) / n
+        if seen <= CROWDED * POINTS_PER_COLUMN:
+            break
+        if attempt == 1:
+            return knn(pts, pts, k)
+        cell *= math.sqrt(POINTS_PER_COLUMN / seen)
     xs, ys, zs = (np.ascontiguousarray(pts[order, j]) for j in range(3))
     dist = np.empty((n, k), np.float32)
     idx = np.empty((n, k), np.int64)
