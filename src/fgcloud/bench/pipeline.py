@@ -6,7 +6,8 @@ What each figure includes (N = points of the benchmark input):
 * ``filter``: fgcloud's filter computation (Algorithm 1: neighbour search, statistics, fit,
   decision) on the whole input in memory; ``filter_open3d`` the Open3D pair on the same points.
 * ``prepare``: CPU preparation of every tile (features, the IDS chain, neighbour / pooling /
-  up-sampling indices) at the given tile size, including the halo points.
+  up-sampling indices) at the given tile size, including the halo points; after one untimed preparation of a
+  small block (``prepare_warmup_s``: loading the compiled kernels, once per process).
 * ``network``: the network's forward pass over every prepared tile (inference mode, autocast on
   CUDA), including the copy to the device and the softmax; excludes ``prepare``.
 * ``write``: encoding N points to LAZ with a new classification.
@@ -128,6 +129,12 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
                 for b, c in zip(blocks, cores, strict=True):
                     prepared.append(predictor.prepare_tile(b[:c], b[c:]))
 
+            # a first, untimed preparation of a small block loads the compiled kernels (numba's cache: ~1.4 s
+            # once per process), as the network's warm-up below does for the network
+            t = time.perf_counter()
+            small = blocks[0][: min(cores[0], 20_000)]
+            predictor.prepare_tile(small, small[:0])
+            out["prepare_warmup_s"] = time.perf_counter() - t
             timed("prepare", prep)
             if "network" in stages:
                 out["compiled"] = wants_compile(run_cfg, dev, n, predictor.backend, predictor.model)
