@@ -59,7 +59,8 @@ def main() -> None:
     xs, ys = [], []
 
     def load(path):
-        return load_labelled(path, cmap, source=cfg.source(path), feature_set=fs, ground=cfg.ground)
+        return load_labelled(path, cmap, source=cfg.source(path), feature_set=fs, ground=cfg.ground,
+                             ambiguous_ground_hag=cfg.ambiguous_ground_hag)
 
     for path in cfg.train:
         c = load(path)

@@ -15,7 +15,7 @@ from fgcloud.errors import InputError, OptionError
 from fgcloud.models.fgnet import create_model
 from fgcloud.models.weights import load_checkpoint, load_model
 from fgcloud.training.trainer import crop_keep, load_config, load_labelled, random_crop
-from tests.conftest import SAMPLE
+from tests.conftest import SAMPLE, shared
 
 runner = CliRunner()
 
@@ -130,6 +130,37 @@ def test_bad_config(tmp_path):
         load_config(bad)
     res = runner.invoke(app, ["train", "--config", str(tmp_path / "none.toml")])
     assert res.exit_code == 2
+
+
+def test_ambiguous_ground_is_ignored_only_where_low_vegetation_is_not_labelled():
+    """au/house (LAStools classes 1/2/5/6: no low vegetation) loses its ground labels above 0.15 m over
+    the DTM; an IGN tile, which labels low vegetation (3), keeps every label; off by default."""
+    house = str(shared("als/au/house.laz"))
+    plain = load_labelled(house, DEFAULT_CLASS_MAP, feature_set="v3")
+    cut = load_labelled(house, DEFAULT_CLASS_MAP, feature_set="v3", ambiguous_ground_hag=0.15)
+    ground = DEFAULT_CLASS_MAP.names.index("ground")
+    was = plain.labels == ground
+    high = was & (plain.hag > 0.15)
+    assert plain.ignored_ground == 0 and high.sum() > 1000  # 36% of its ground is 0.15-0.5 m up
+    assert cut.ignored_ground == high.sum()
+    assert (cut.labels[high] == -1).all() and (cut.labels[~high] == plain.labels[~high]).all()
+    # a feature set without the DTM still gets the cut (the DTM is computed for it) and no hag
+    v2 = load_labelled(house, DEFAULT_CLASS_MAP, feature_set="v2", ambiguous_ground_hag=0.15)
+    assert v2.hag is None and v2.ignored_ground == cut.ignored_ground
+    ign = str(shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz"))
+    a = load_labelled(ign, DEFAULT_CLASS_MAP, source="ign", feature_set="v3")
+    b = load_labelled(ign, DEFAULT_CLASS_MAP, source="ign", feature_set="v3", ambiguous_ground_hag=0.15)
+    assert b.ignored_ground == 0 and (a.labels == b.labels).all()
+    # an AHN source has no low vegetation class by its codes
+    ahn = str(shared("als/nl/geo1101/Delft_manually_classified.las"))
+    assert load_labelled(ahn, DEFAULT_CLASS_MAP, source="ahn", feature_set="v3",
+                         ambiguous_ground_hag=0.15).ignored_ground > 0
+
+
+def test_ambiguous_ground_hag_is_checked(tmp_path):
+    cfg = write_config(tmp_path, extra="ambiguous_ground_hag = -1\n")
+    with pytest.raises(OptionError, match="ambiguous_ground_hag"):
+        load_config(cfg)
 
 
 def test_evaluate_cli_json(tmp_path):

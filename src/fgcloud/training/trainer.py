@@ -76,6 +76,10 @@ class TrainConfig:
     intensity_jitter: float = 0.0
     #: SMRF parameters of the DTM behind the "hag" feature of feature set v3 (GroundConfig fields)
     ground: dict = field(default_factory=dict)
+    #: files with no low-vegetation class (no ASPRS 3; AHN, ground-filter sources): their ground labels
+    #: more than this many metres above the DTM are ignored, not taught as ground. A ground filter's
+    #: "ground" holds the low vegetation such a file cannot label (0: off)
+    ambiguous_ground_hag: float = 0.0
     progress_s: float = 30.0  # a progress line at least this often, terminal or not
     val_every: int = 1  # validate every this many epochs (and after the last)
     seed: int = 0
@@ -160,6 +164,9 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         GroundConfig(**cfg.ground)
     except TypeError as exc:
         raise OptionError(f"{path}: [train] ground: {exc}") from None
+    if not (isinstance(cfg.ambiguous_ground_hag, (int, float)) and 0 <= cfg.ambiguous_ground_hag <= 100):
+        raise OptionError(f"{path}: ambiguous_ground_hag is a height in metres in [0, 100] (0: off; got "
+                          f"{cfg.ambiguous_ground_hag!r})")
     if not 0 < cfg.label_fraction <= 1:
         raise OptionError(f"--label-fraction must be in (0, 1] (got {cfg.label_fraction})")
     if not (0 <= cfg.decimate <= 1 and 0 < cfg.decimate_min <= 1):
@@ -179,6 +186,7 @@ class LabelledCloud:
     hag: np.ndarray | None = None  # height above the file's DTM, metres (feature set v3)
     source: str = "asprs"
     stats: dict = field(default_factory=dict)  # what the file looks like to the model (``domain_stats``)
+    ignored_ground: int = 0  # ground labels ignored by ``ambiguous_ground_hag``
 
 
 def domain_stats(block: np.ndarray, density: float, intensity_scale: float) -> dict:
@@ -190,20 +198,30 @@ def domain_stats(block: np.ndarray, density: float, intensity_scale: float) -> d
             "multi_return": float((nr > 1).mean()) if len(block) else 0.0}
 
 
+#: ASPRS low vegetation (IGN too): a file holding it tells low plants from ground
+LOW_VEGETATION = 3
+
+
 def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, seed: int = 0, *,
-                  source: str = "asprs", feature_set: str = "v2", ground: dict | None = None) -> LabelledCloud:
+                  source: str = "asprs", feature_set: str = "v2", ground: dict | None = None,
+                  ambiguous_ground_hag: float = 0.0) -> LabelledCloud:
+    """A labelled file as training reads it. With ``ambiguous_ground_hag`` > 0, a file without low
+    vegetation labels (``LOW_VEGETATION``, or a source whose codes have none: ahn, ground) keeps
+    its ground labels only up to that height above its DTM; the ones above are ignored."""
     from fgcloud.ground.dtm import GroundConfig, dtm_of_points, occupied_density
     from fgcloud.models.inputs import DTM_FEATURE_SETS
 
     cloud = open_cloud(path)
     factors = metric_factors(cloud)
     parts, labels = [], []
+    low_vegetation = False
     origin = np.floor(np.asarray(cloud.header.mins) * np.array([factors[0], factors[0], factors[1]]))
     start = 0
     cmap = class_map.for_source(source)
     for rec in cloud.chunks():
         parts.append(to_block(rec, factors, origin, start))
         labels.append(cmap.to_model(np.asarray(rec.classification)))
+        low_vegetation |= bool((np.asarray(rec.classification) == LOW_VEGETATION).any())
         start += len(rec)
     block = np.concatenate(parts) if parts else np.empty(0, BLOCK_DTYPE)
     lab = np.concatenate(labels) if labels else np.empty(0, np.int64)
@@ -212,12 +230,20 @@ def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, s
         hidden = rng.random(len(lab)) >= label_fraction
         lab = np.where(hidden, -1, lab)
     density = occupied_density(block["x"], block["y"]) if len(block) else 0.0
-    hag = None
-    if feature_set in DTM_FEATURE_SETS and len(block):
+    hag, ignored = None, 0
+    ambiguous = ambiguous_ground_hag > 0 and (source in ("ahn", "ground") or not low_vegetation)
+    if (feature_set in DTM_FEATURE_SETS or ambiguous) and len(block):
         dtm = dtm_of_points(block["x"], block["y"], block["z"], GroundConfig(**(ground or {})), density=density)
         hag = dtm.height(block["x"], block["y"], block["z"])
+        if ambiguous:
+            ground_id = class_map.names.index("ground") if "ground" in class_map.names else -1
+            above = (lab == ground_id) & (hag > ambiguous_ground_hag)
+            ignored = int(above.sum())
+            lab = np.where(above, -1, lab)
+        if feature_set not in DTM_FEATURE_SETS:
+            hag = None
     scale = intensity_scale(block["intensity"])
-    return LabelledCloud(cloud.name, block, lab, scale, hag, source, domain_stats(block, density, scale))
+    return LabelledCloud(cloud.name, block, lab, scale, hag, source, domain_stats(block, density, scale), ignored)
 
 
 def crop_indices(cloud: LabelledCloud, n: int, rng: np.random.Generator, keep: float = 1.0,
@@ -447,9 +473,14 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
                     st[k] = v.to(device)
     t_load = time.perf_counter()
     clouds = [load_labelled(p, class_map, cfg.label_fraction, cfg.seed, source=cfg.source(p),
-                            feature_set=model.cfg.feature_set, ground=cfg.ground) for p in cfg.train]
+                            feature_set=model.cfg.feature_set, ground=cfg.ground,
+                            ambiguous_ground_hag=cfg.ambiguous_ground_hag) for p in cfg.train]
     log(f"loaded {len(clouds)} training files ({sum(len(c.block) for c in clouds):,} points) in "
         f"{time.perf_counter() - t_load:.0f} s")
+    if cfg.ambiguous_ground_hag > 0:
+        files = [c for c in clouds if c.ignored_ground]
+        log(f"ambiguous_ground_hag {cfg.ambiguous_ground_hag:g} m: {sum(c.ignored_ground for c in files):,} ground "
+            f"labels ignored in {len(files)} files without low vegetation labels")
     sampler = CropSampler(clouds, cfg, len(class_map.names), [cfg.weights.get(p, 1.0) for p in cfg.train])
     # the classes each source labels at all (the scene loss must not learn "absent" from silence)
     source_known = {c.source: np.isin(np.arange(len(class_map.names)),
