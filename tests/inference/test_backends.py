@@ -64,18 +64,19 @@ def test_a_checkpoint_on_backend_onnx_is_exported_in_memory(tmp_path):
     assert sorted(p.name for p in folder.iterdir()) == ["copy.onnx", "copy.pt"]
 
 
-def test_the_shipped_model_has_its_export_in_the_package(tmp_path):
-    """The shipped .onnx was exported from the shipped checkpoint's exact bytes, so --backend onnx uses it at once
+@pytest.mark.parametrize("name", ["fgnet-v0-ign", "fgnet-v0-multi"])
+def test_the_shipped_model_has_its_export_in_the_package(tmp_path, name):
+    """Each shipped .onnx was exported from its checkpoint's exact bytes, so --backend onnx uses it at once
     (no 20 s export) and labels as torch does."""
     from fgcloud.inference.backends import read_onnx, sha256
     from fgcloud.models.pretrained import resolve_weights
 
-    weights = Path(resolve_weights(None))
+    weights = Path(resolve_weights(name))
     _, meta = read_onnx(weights.with_suffix(".onnx"))
-    assert meta["weights_sha256"] == sha256(weights), "re-export: fgcloud export -o src/fgcloud/weights/fgnet-v0-ign.onnx"
-    segment([str(SAMPLE), "-o", str(tmp_path / "torch.laz")])
+    assert meta["weights_sha256"] == sha256(weights), f"re-export: fgcloud export -w {name} -o {weights.with_suffix('.onnx')}"
+    segment([str(SAMPLE), "-o", str(tmp_path / "torch.laz"), "--weights", name])
     result = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "onnx.laz"), "--backend", "onnx", "-q",
-                                 "--report", str(tmp_path / "r.json")])
+                                 "--weights", name, "--report", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
     assert "exporting" not in result.output
     assert json.loads((tmp_path / "r.json").read_text())["backend"] == "onnx"

@@ -18,6 +18,8 @@ def test_shipped_weights_load_and_describe_themselves():
     assert state["config"]["use_global"] is True  # FG-Net-v0
     assert "train_config" in state and state["history"]
     assert DEFAULT_WEIGHTS.stat().st_size < 10 * 2**20
+    # what segment's out-of-range warning compares inputs with: its five training files' range
+    assert state["inputs"]["domain"]["density"] == [8.25, 39.0] and len(state["training_data"]) == 5
 
 
 def test_sample_segmented_with_default_weights(tmp_path):
@@ -57,3 +59,58 @@ def test_tile_size_agreement_on_the_sample(tmp_path):
     """The same on the repo's sample (1 tile vs 4 tiles of 2e4 points): measured 98.9%."""
     a, b = _labels(tmp_path, SAMPLE, 500_000, "a.laz"), _labels(tmp_path, SAMPLE, 20_000, "b.laz")
     assert (a == b).mean() >= 0.98
+
+
+def test_multi_country_weights_load_and_describe_themselves():
+    from fgcloud.models.pretrained import PRETRAINED, resolve_weights
+
+    path = resolve_weights("fgnet-v0-multi")
+    model, cmap, state = load_model(path)
+    assert cmap.names == PRETRAINED["fgnet-v0-multi"].classes
+    assert state["config"]["feature_set"] == PRETRAINED["fgnet-v0-multi"].feature_set == "v3"
+    assert len(state["train_config"]["train"]) == 29 and state["inputs"]["domain"]["density"][0] < 0.2
+    assert state["history"][-1]["epoch"] == state["train_config"]["epochs"] - 1  # the run's last epoch
+
+
+def test_multi_country_weights_transfer_where_the_ign_weights_do_not(tmp_path):
+    """Two validation files from other countries (never trained on): the Danish 1 km tile (1 pt/m2) and
+    the Australian house scanned as a single-return sensor would (every return 1 of 1). Measured with
+    benchmarks/eval_sensor.py: Danish 0.115 (IGN weights) vs 0.65; house, single return: vegetation IoU
+    0.39 vs 0.96."""
+    from fgcloud.models.pretrained import resolve_weights
+
+    dk = shared("als/dk/1km_6171_727_decimated.las")
+    house = shared("als/au/house.laz")
+    las = laspy.read(house)
+    las.return_number = np.ones(len(las.points), np.uint8)
+    las.number_of_returns = np.ones(len(las.points), np.uint8)
+    single = tmp_path / "house_single_return.las"
+    las.write(single)
+    scores = {}
+    for name in ("fgnet-v0-ign", "fgnet-v0-multi"):
+        model, cmap, state = load_model(resolve_weights(name))
+        ground = (state.get("inputs") or {}).get("ground")
+        scores[name] = (evaluate_clouds(model, cmap, [open_cloud(dk)], ground=ground)["miou"],
+                        evaluate_clouds(model, cmap, [open_cloud(single)], ground=ground)
+                        ["per_class"]["vegetation"]["iou"])
+    assert scores["fgnet-v0-multi"][0] > scores["fgnet-v0-ign"][0] + 0.3, scores
+    assert scores["fgnet-v0-multi"][1] > 0.9 and scores["fgnet-v0-ign"][1] < 0.6, scores
+
+
+def test_out_of_domain_warning_points_to_the_multi_country_weights(tmp_path):
+    """The IGN weights (trained on 8-39 pt/m2) on a real 2.4 pt/m2 US file: the warning names the shipped
+    model that covers it, which then runs without one (the file is one of its training files)."""
+    from typer.testing import CliRunner
+
+    from fgcloud.cli.main import app as cli
+
+    src = shared("als/us/lake.laz")
+    res = CliRunner().invoke(cli, ["segment", "-q", str(src), "-o", str(tmp_path / "o.laz"),
+                                   "--weights", "fgnet-v0-ign"])
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "outside the model's training data" in lines[0], lines
+    assert "try --weights fgnet-v0-multi" in lines[0]
+    res = CliRunner().invoke(cli, ["segment", "-q", str(src), "-o", str(tmp_path / "m.laz"),
+                                   "--weights", "fgnet-v0-multi"])
+    assert res.exit_code == 0 and res.stderr.strip() == "", res.stderr

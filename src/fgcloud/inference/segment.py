@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +41,18 @@ from fgcloud.tiling.engine import convert_records, scatter
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud
 
 DEFAULT_WEIGHTS = PRETRAINED[DEFAULT].path()  # package data: found after a wheel install too
+
+
+def remedy(weights) -> str:
+    """What to try when an input is outside the training data of ``weights``."""
+    tune = "fine-tune on a few labelled tiles: fgcloud train --init"
+    try:
+        ign = Path(weights).resolve() == PRETRAINED["fgnet-v0-ign"].path().resolve()
+    except (OSError, TypeError):
+        ign = False
+    if ign and PRETRAINED["fgnet-v0-multi"].path().exists():
+        return f"try --weights fgnet-v0-multi, trained on six countries and 0.1-39 pt/m2, or {tune}"
+    return tune
 VEGETATION_BREAKS = (0.5, 1.5)  # metres: low (3) / medium (4) / high (5) vegetation
 
 
@@ -214,7 +227,7 @@ class SegmentStage(Stage):
         if reasons:
             names = ", ".join(c.name for c in tiled.clouds)
             tiled.clouds[0].warnings.append(f"{names}: outside the model's training data: {'; '.join(reasons)}; "
-                                            "labels may be poor (fine-tune on a few labelled tiles: fgcloud train --init)")
+                                            f"labels may be poor ({remedy(self.weights)})")
         if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend, predictor.model):
             t = time.perf_counter()
             compile_first_levels(predictor.model)

@@ -20,7 +20,7 @@ same features whatever the tiling (given a halo >= 10 m):
                  ((l1-l2)/l1, (l2-l3)/l1, l3/l1, 1 - |n_z|), what the classical baselines rely on
   z_range        max - min z of the k-NN, / 1 m, clipped to [0, 4] (roughness: low vegetation)
   above_nbr_min  z - min z of the k-NN, / 1 m, clipped to [0, 4]
-``v3`` (default for new models): as v2, but ``hag`` is the height above the cloud's DTM (SMRF on one
+``v3`` (the multi-country configs, ``fgnet-v0-multi``): as v2, but ``hag`` is the height above the cloud's DTM (SMRF on one
 raster per cloud, ``fgcloud.ground``), / 10 m, clipped to [-1, 6]: the 10 m cell minimum fails on
 slopes and under roofs wider than a cell. The DTM is the same for every tile, so the feature does
 not depend on the tiling either.

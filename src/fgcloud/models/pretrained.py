@@ -28,6 +28,10 @@ PRETRAINED = {
     "fgnet-v0-ign": Pretrained("fgnet-v0-ign", "fgnet-v0", "fgnet-v0-ign.pt", "v2",
                                ("ground", "vegetation", "building", "water", "bridge"),
                                "IGN LiDAR HD tiles (France), 8-35 pt/m2"),
+    "fgnet-v0-multi": Pretrained("fgnet-v0-multi", "fgnet-v0", "fgnet-v0-multi.pt", "v3",
+                                 ("ground", "vegetation", "building", "water", "bridge"),
+                                 "29 labelled ALS files from France, the Netherlands, the US, Denmark, Canada "
+                                 "and Australia, 0.1-39 pt/m2"),
 }
 DEFAULT = "fgnet-v0-ign"
 
