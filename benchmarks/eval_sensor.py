@@ -101,8 +101,10 @@ def main() -> None:
                 print(f"{path.name:45s} {kind:15s} {cells}", flush=True)
                 if file != path:
                     file.unlink()
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1, default=lambda v: None))
+    if args.json:  # strict JSON: a file without a class has null, not NaN
+        rows = [{k: ({m: (None if isinstance(v, float) and math.isnan(v) else v) for m, v in c.items()}
+                     if isinstance(c, dict) else c) for k, c in r.items()} for r in rows]
+        args.json.write_text(json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=1, allow_nan=False))
 
 
 if __name__ == "__main__":

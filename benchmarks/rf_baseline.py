@@ -58,12 +58,14 @@ def main() -> None:
     t0 = time.perf_counter()
     xs, ys = [], []
 
-    def load(path):
+    def load(path, training=False):
+        """Training files as the network's training reads them; validation files with every label, as
+        ``fgcloud evaluate`` scores them."""
         return load_labelled(path, cmap, source=cfg.source(path), feature_set=fs, ground=cfg.ground,
-                             ambiguous_ground_hag=cfg.ambiguous_ground_hag)
+                             ambiguous_ground_hag=cfg.ambiguous_ground_hag if training else 0.0)
 
     for path in cfg.train:
-        c = load(path)
+        c = load(path, training=True)
         f = geometric_features(c.block, feature_set=fs, hag=c.hag)
         ok = np.flatnonzero(c.labels >= 0)
         take = rng.choice(ok, min(len(ok), args.train_points // len(cfg.train)), replace=False)

@@ -99,7 +99,7 @@ def test_multi_country_weights_transfer_where_the_ign_weights_do_not(tmp_path):
 
 def test_out_of_domain_warning_points_to_the_multi_country_weights(tmp_path):
     """The IGN weights (trained on 8-39 pt/m2) on a real 2.4 pt/m2 US file: the warning names the shipped
-    model that covers it, which then runs without one (the file is one of its training files)."""
+    model whose training ranges cover it, which then runs without one (the file is one of its training files)."""
     from typer.testing import CliRunner
 
     from fgcloud.cli.main import app as cli
@@ -114,3 +114,13 @@ def test_out_of_domain_warning_points_to_the_multi_country_weights(tmp_path):
     res = CliRunner().invoke(cli, ["segment", "-q", str(src), "-o", str(tmp_path / "m.laz"),
                                    "--weights", "fgnet-v0-multi"])
     assert res.exit_code == 0 and res.stderr.strip() == "", res.stderr
+    # the advice follows the model, not its path: a copy of the IGN weights gets it too
+    copy = tmp_path / "my-ign.pt"
+    copy.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    res = CliRunner().invoke(cli, ["segment", "-q", str(src), "-o", str(tmp_path / "c.laz"), "--weights", str(copy)])
+    assert res.exit_code == 0 and "try --weights fgnet-v0-multi" in res.stderr, res.stderr
+    # an input outside the multi-country model's ranges too (0.017 pt/m2) is not sent there
+    dk = shared("als/dk/1km_6171_727_decimated.las")
+    res = CliRunner().invoke(cli, ["segment", "-q", str(dk), "-o", str(tmp_path / "d.laz")])
+    assert res.exit_code == 0 and "outside the model's training data" in res.stderr, res.stderr
+    assert "fgnet-v0-multi" not in res.stderr

@@ -157,10 +157,33 @@ def test_ambiguous_ground_is_ignored_only_where_low_vegetation_is_not_labelled()
                          ambiguous_ground_hag=0.15).ignored_ground > 0
 
 
-def test_ambiguous_ground_hag_is_checked(tmp_path):
-    cfg = write_config(tmp_path, extra="ambiguous_ground_hag = -1\n")
+@pytest.mark.parametrize("value", ["-1", "true", '"0.2"', "1e9"])
+def test_ambiguous_ground_hag_is_checked(tmp_path, value):
+    cfg = write_config(tmp_path, extra=f"ambiguous_ground_hag = {value}\n")
     with pytest.raises(OptionError, match="ambiguous_ground_hag"):
         load_config(cfg)
+
+
+def test_ambiguous_ground_needs_a_ground_class():
+    """A class map without "ground": nothing to cut, and nothing reported as cut."""
+    from fgcloud.classes import ClassMap
+
+    house = str(shared("als/au/house.laz"))
+    cmap = ClassMap.from_dict({"names": ["vegetation", "building"], "codes": {3: 0, 4: 0, 5: 0, 6: 1},
+                               "write_codes": [5, 6]})
+    plain = load_labelled(house, cmap, feature_set="v3")
+    cut = load_labelled(house, cmap, feature_set="v3", ambiguous_ground_hag=0.15)
+    assert cut.ignored_ground == 0 and (cut.labels == plain.labels).all()
+
+
+def test_init_from_weights_of_another_feature_set_is_refused(tmp_path):
+    """fgnet-v0-multi reads feature set v3; a config whose model reads v2 (the default) would fine-tune it on
+    inputs of another meaning with matching shapes: a one-line error, nothing written."""
+    cfg = write_config(tmp_path)
+    res = runner.invoke(app, ["train", "--config", str(cfg), "--init", "fgnet-v0-multi"])
+    assert res.exit_code == 2, res.output
+    assert "feature set v3" in res.output and 'feature_set = "v3"' in res.output
+    assert not (tmp_path / "run").exists()
 
 
 def test_evaluate_cli_json(tmp_path):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -43,16 +42,22 @@ from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud
 DEFAULT_WEIGHTS = PRETRAINED[DEFAULT].path()  # package data: found after a wheel install too
 
 
-def remedy(weights) -> str:
-    """What to try when an input is outside the training data of ``weights``."""
+def remedy(tiled, domain: dict) -> str:
+    """What to try when ``tiled`` is outside ``domain`` (the running model's training ranges): the shipped
+    multi-country model when the input lies inside its ranges and it is not the model running."""
     tune = "fine-tune on a few labelled tiles: fgcloud train --init"
-    try:
-        ign = Path(weights).resolve() == PRETRAINED["fgnet-v0-ign"].path().resolve()
-    except (OSError, TypeError):
-        ign = False
-    if ign and PRETRAINED["fgnet-v0-multi"].path().exists():
-        return f"try --weights fgnet-v0-multi, trained on six countries and 0.1-39 pt/m2, or {tune}"
-    return tune
+    multi = PRETRAINED["fgnet-v0-multi"]
+    if not multi.path().exists():
+        return tune
+    from fgcloud.models.weights import read_checkpoint
+
+    theirs = (read_checkpoint(multi.path()).get("inputs") or {}).get("domain") or {}
+    if not theirs or theirs == domain or domain_check(tiled, theirs)[1]:
+        return tune
+    lo, hi = theirs["density"]
+    return f"try --weights fgnet-v0-multi, trained on eight countries and {lo:.2g}-{hi:.2g} pt/m2, or {tune}"
+
+
 VEGETATION_BREAKS = (0.5, 1.5)  # metres: low (3) / medium (4) / high (5) vegetation
 
 
@@ -227,7 +232,7 @@ class SegmentStage(Stage):
         if reasons:
             names = ", ".join(c.name for c in tiled.clouds)
             tiled.clouds[0].warnings.append(f"{names}: outside the model's training data: {'; '.join(reasons)}; "
-                                            f"labels may be poor ({remedy(self.weights)})")
+                                            f"labels may be poor ({remedy(tiled, self.domain)})")
         if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend, predictor.model):
             t = time.perf_counter()
             compile_first_levels(predictor.model)

@@ -164,7 +164,8 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         GroundConfig(**cfg.ground)
     except TypeError as exc:
         raise OptionError(f"{path}: [train] ground: {exc}") from None
-    if not (isinstance(cfg.ambiguous_ground_hag, (int, float)) and 0 <= cfg.ambiguous_ground_hag <= 100):
+    if (isinstance(cfg.ambiguous_ground_hag, bool) or not isinstance(cfg.ambiguous_ground_hag, (int, float))
+            or not 0 <= cfg.ambiguous_ground_hag <= 100):
         raise OptionError(f"{path}: ambiguous_ground_hag is a height in metres in [0, 100] (0: off; got "
                           f"{cfg.ambiguous_ground_hag!r})")
     if not 0 < cfg.label_fraction <= 1:
@@ -231,13 +232,13 @@ def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, s
         lab = np.where(hidden, -1, lab)
     density = occupied_density(block["x"], block["y"]) if len(block) else 0.0
     hag, ignored = None, 0
-    ambiguous = ambiguous_ground_hag > 0 and (source in ("ahn", "ground") or not low_vegetation)
+    ambiguous = (ambiguous_ground_hag > 0 and "ground" in class_map.names
+                 and (source in ("ahn", "ground") or not low_vegetation))
     if (feature_set in DTM_FEATURE_SETS or ambiguous) and len(block):
         dtm = dtm_of_points(block["x"], block["y"], block["z"], GroundConfig(**(ground or {})), density=density)
         hag = dtm.height(block["x"], block["y"], block["z"])
         if ambiguous:
-            ground_id = class_map.names.index("ground") if "ground" in class_map.names else -1
-            above = (lab == ground_id) & (hag > ambiguous_ground_hag)
+            above = (lab == class_map.names.index("ground")) & (hag > ambiguous_ground_hag)
             ignored = int(above.sum())
             lab = np.where(above, -1, lab)
         if feature_set not in DTM_FEATURE_SETS:
@@ -460,8 +461,13 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
         log(f"resumed from {out_dir / 'last.pt'} at epoch {start_epoch}")
     elif init:
         from fgcloud.models.pretrained import resolve_weights
+        from fgcloud.models.weights import read_checkpoint
 
         init = resolve_weights(init)
+        theirs = (read_checkpoint(init).get("config") or {}).get("feature_set", "v1")
+        if theirs != model.cfg.feature_set:  # same shapes, another meaning of the inputs: refuse
+            raise OptionError(f"--init {init}: its weights read feature set {theirs}, the config's model "
+                              f"{model.cfg.feature_set}; set [model] feature_set = \"{theirs}\" in the config")
         load_checkpoint(init, model, strict_head=False)
         log(f"initialised from {init}")
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the weights it starts from are known to fit
