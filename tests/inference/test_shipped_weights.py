@@ -124,3 +124,14 @@ def test_out_of_domain_warning_points_to_the_multi_country_weights(tmp_path):
     res = CliRunner().invoke(cli, ["segment", "-q", str(dk), "-o", str(tmp_path / "d.laz")])
     assert res.exit_code == 0 and "outside the model's training data" in res.stderr, res.stderr
     assert "fgnet-v0-multi" not in res.stderr
+
+
+def test_a_misspelt_model_name_lists_the_shipped_ones(tmp_path):
+    from typer.testing import CliRunner
+
+    from fgcloud.cli.main import app as cli
+
+    res = CliRunner().invoke(cli, ["segment", str(SAMPLE), "-o", str(tmp_path / "o.laz"), "-w", "fgnet-v0-mult"])
+    assert res.exit_code == 2 and not (tmp_path / "o.laz").exists()
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "fgnet-v0-ign, fgnet-v0-multi" in lines[0], lines

@@ -42,4 +42,9 @@ def resolve_weights(name_or_path: str | None) -> str:
         return str(PRETRAINED[DEFAULT].path())
     if name_or_path in PRETRAINED:
         return str(PRETRAINED[name_or_path].path())
+    if name_or_path and not Path(name_or_path).suffix and "/" not in name_or_path and not Path(name_or_path).exists():
+        from fgcloud.errors import InputError
+
+        raise InputError(f"{name_or_path}: no such weights file, and not a shipped model's name "
+                         f"({', '.join(PRETRAINED)})")
     return name_or_path
