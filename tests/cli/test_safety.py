@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
@@ -222,6 +223,33 @@ def test_a_catalog_stops_on_a_signal_after_its_first_file(tmp_path, sig):
     manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
     assert sorted(Path(k).name for k in manifest["files"]) == written
     assert leftovers(out) == [".fgcloud-manifest.json"]  # no partial output beside the whole files
+
+
+def test_a_ctrl_c_outside_the_command_body_still_gets_its_line(monkeypatch, capsys):
+    """Typer turns a KeyboardInterrupt raised outside the command's body (here: as the command's context
+    closes, as when Ctrl-C lands just after a catalog's last file) into a silent exit 130. CI caught the
+    catalog test above getting exit 130 and an empty stderr."""
+    from fgcloud.cli import main as cli
+    from fgcloud.runner import signals
+
+    toy = typer.Typer()
+
+    @toy.command()
+    def run(ctx: typer.Context) -> None:
+        ctx.call_on_close(lambda: signals._handler(signal.SIGINT, None))  # the real handler, as the signal would
+
+    monkeypatch.setattr(cli, "app", toy)
+    monkeypatch.setattr(signals, "received", None)
+    monkeypatch.setattr(signals, "files_committed", 0)
+    monkeypatch.setattr(signals, "_finishing", False)  # an earlier in-process run's commit leaves it set
+    monkeypatch.setattr(signals, "_depth", 0)
+    monkeypatch.setattr(sys, "argv", ["fgcloud"])
+    with pytest.raises(SystemExit) as stop:
+        cli.main()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # main() ignores them once it is done
+        signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+    assert stop.value.code == 130
+    assert lines(capsys.readouterr().err) == ["fgcloud: interrupted (Ctrl-C); no output was written"]
 
 
 def test_after_sigkill_the_next_run_reclaims_what_was_left(tmp_path, big_laz):

@@ -1084,18 +1084,13 @@ def main() -> None:
     install_signal_handlers()
     try:
         code = app(standalone_mode=False)
+        if code == 130 and stop_signal() == signal.SIGINT:
+            # Typer turns a KeyboardInterrupt raised outside the command's body (a Ctrl-C that lands
+            # while it parses options, or just after a catalog's last file) into a silent 130
+            _interrupted(signal.SIGINT, "Ctrl-C")
     except (KeyboardInterrupt, typer.Abort, Interrupted) as exc:
         signum = exc.signum if isinstance(exc, Interrupted) else 2
-        name = "Ctrl-C" if signum == 2 else f"signal {exc}"
-        from fgcloud.runner import signals
-
-        done = signals.files_committed
-        say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before it, "
-                                                  "each whole and in the output "
-                                                  "folder's manifest (--resume goes on from there)" if done else
-                                                  "no output was written"))
-        _done()
-        sys.exit(128 + signum)
+        _interrupted(signum, "Ctrl-C" if signum == 2 else f"signal {exc}")
     except (BrokenPipeError, StdoutClosed):
         # the reader of stdout went away (``| head``): stop quietly, as other tools do
         with contextlib.suppress(OSError):
@@ -1110,6 +1105,19 @@ def main() -> None:
         raise
     _done()
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _interrupted(signum: int, name: str) -> None:
+    """One line for a run stopped by a signal, saying what it left, and exit 128 + signal."""
+    from fgcloud.runner import signals
+
+    done = signals.files_committed
+    say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before it, "
+                                              "each whole and in the output "
+                                              "folder's manifest (--resume goes on from there)" if done else
+                                              "no output was written"))
+    _done()
+    sys.exit(128 + signum)
 
 
 def _done() -> None:
