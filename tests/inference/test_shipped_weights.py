@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import laspy
 import numpy as np
+import pytest
 
 from fgcloud.evaluation.metrics import evaluate_clouds
 from fgcloud.inference.segment import DEFAULT_WEIGHTS, SegmentRun, run_segment
@@ -135,3 +136,17 @@ def test_a_misspelt_model_name_lists_the_shipped_ones(tmp_path):
     assert res.exit_code == 2 and not (tmp_path / "o.laz").exists()
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "fgnet-v0-ign, fgnet-v0-multi" in lines[0], lines
+
+
+@pytest.mark.parametrize("command", ["segment", "evaluate"])
+def test_an_empty_weights_option_is_an_error_not_the_current_folder(tmp_path, command):
+    """``-w "$UNSET"`` used to say ": is a directory, not a weights file"."""
+    from typer.testing import CliRunner
+
+    from fgcloud.cli.main import app as cli
+
+    args = [command, str(SAMPLE), "-w", ""] + (["-o", str(tmp_path / "o.laz")] if command == "segment" else [])
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2 and list(tmp_path.iterdir()) == []
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--weights is empty" in lines[0] and "fgnet-v0-multi" in lines[0], lines

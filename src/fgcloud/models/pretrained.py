@@ -42,6 +42,10 @@ def resolve_weights(name_or_path: str | None) -> str:
         return str(PRETRAINED[DEFAULT].path())
     if name_or_path in PRETRAINED:
         return str(PRETRAINED[name_or_path].path())
+    if not name_or_path.strip():  # `-w ""`, `-w "$UNSET"`: not the current folder
+        from fgcloud.errors import OptionError
+
+        raise OptionError(f"--weights is empty: give a weights file or a shipped model's name ({', '.join(PRETRAINED)})")
     if name_or_path and not Path(name_or_path).suffix and "/" not in name_or_path and not Path(name_or_path).exists():
         from fgcloud.errors import InputError
 
