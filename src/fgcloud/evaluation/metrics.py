@@ -58,12 +58,20 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
         cmap = class_map.for_source(source)
         with WorkFolder() as folder, TiledCloud.build([cloud], folder, tile_points=tile_points, halo=halo) as tiled:
             predictor.attach(tiled)
-            pred = np.zeros(tiled.n_points, dtype=np.int64)
+            # one byte a point, on disk in the run's work folder: a file larger than memory is scored too
+            dtype = np.uint8 if n < 255 else np.uint16
+            unpredicted = np.iinfo(dtype).max
+            pred = np.lib.format.open_memmap(folder / "pred.npy", mode="w+", dtype=dtype, shape=(max(tiled.n_points, 1),))
+            pred[:] = unpredicted
             for index, probs in predict_tiles(predictor, tiled.tiles, workers=workers):
                 pred[index] = probs.argmax(axis=1)
-            truth = np.concatenate([cmap.to_model(np.asarray(r.classification))
-                                    for _, r in tiled.stores[0].chunks(1 << 20)]) if tiled.n_points else np.zeros(0, np.int64)
-            file_cm = confusion(truth, pred, n)
+            file_cm = np.zeros((n, n), dtype=np.int64)
+            for start, records in (tiled.stores[0].chunks(1 << 20) if tiled.n_points else ()):
+                part = np.asarray(pred[start : start + len(records)], dtype=np.int64)
+                if (part == unpredicted).any():  # a point no tile predicted must not score as class 0
+                    raise RuntimeError(f"{cloud.name}: {int((part == unpredicted).sum())} points were not predicted")
+                file_cm += confusion(cmap.to_model(np.asarray(records.classification)), part, n)
+            del pred
             cm += file_cm
             files.append({"file": cloud.name, "source": source, "density": tiled.surface_density(),
                           **scores(file_cm, class_map.names)})
