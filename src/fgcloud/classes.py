@@ -78,12 +78,23 @@ class ClassMap:
         return cls(names, codes, write_codes)
 
     def for_source(self, source: str) -> ClassMap:
-        """This map with a data source's own code table (``SOURCE_CODES``) for training/evaluation."""
+        """This map with a data source's own code table (``SOURCE_CODES``) for training/evaluation.
+
+        ``asprs`` is the map itself: its ``codes`` are ASPRS codes (a ``[classes]`` table of a training
+        config says which code is which of its classes). Another source's table is matched to the
+        classes by name, ignoring case; a source that labels none of them is an error, not a file
+        whose every point is silently ignored."""
         known = class_sources()
         if source not in known:
             raise OptionError(f"unknown class source {source!r}: use one of {', '.join(known)}")
+        if source == "asprs":
+            return self
         table = known[source]
-        codes = {code: self.names.index(name) for code, name in table.items() if name in self.names}
+        index = {name.lower(): i for i, name in enumerate(self.names)}
+        codes = {code: index[name.lower()] for code, name in table.items() if name.lower() in index}
+        if not codes:
+            raise OptionError(f"class source {source!r} labels {', '.join(sorted(set(table.values())))}: none of "
+                              f"them is one of the model's classes ({', '.join(self.names)})")
         return ClassMap(self.names, codes, self.write_codes)
 
 

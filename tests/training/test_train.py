@@ -233,3 +233,24 @@ centres = "class"
     bad.write_text(f'[data]\ntrain = ["{SAMPLE}"]\nval = [{{ path = "{SAMPLE}", weight = 2 }}]\nallow_overlap = true\n')
     with pytest.raises(OptionError, match="weight must be"):
         load_config(bad)
+
+
+def test_a_custom_class_map_trains_on_its_own_codes():
+    """A [classes] table's codes are what training reads from asprs files. They used to be rebuilt from the
+    fixed ASPRS names: "Tree" and "Roof" got no labels at all, "Ground" neither (a name's case)."""
+    import laspy
+
+    from fgcloud.classes import ClassMap
+
+    house = str(shared("als/au/house.laz"))  # LAStools classes 1, 2, 5, 6
+    cmap = ClassMap.from_dict({"names": ["Ground", "Tree", "Roof"], "codes": {2: 0, 5: 1, 6: 2},
+                               "write_codes": [2, 5, 6]})
+    labels = load_labelled(house, cmap, feature_set="v3").labels
+    codes = np.asarray(laspy.read(house).classification)
+    for code, cls in cmap.codes.items():
+        assert ((labels == cls) == (codes == code)).all() and (codes == code).sum() > 1000
+    assert (labels[codes == 1] == -1).all()
+    # another source's table is matched to the classes by name, whatever the case
+    assert cmap.for_source("ign").codes == {2: 0}
+    with pytest.raises(OptionError, match="none of them is one of the model's classes"):
+        ClassMap.from_dict({"names": ["Tree"], "codes": {5: 0}, "write_codes": [5]}).for_source("ahn")
