@@ -6,12 +6,16 @@ evaluation (codes not listed are ignored: never a negative), and ``write_codes``
 back. Data producers use codes differently, so a training or evaluation file can name a source
 table (``SOURCE_CODES``) instead of the ASPRS one:
 
-- ``asprs``: LAS 1.4 R15 (2 ground; 3, 4, 5 vegetation; 6 building; 9 water; 17 bridge deck).
-- ``ign``: IGN LiDAR HD: ASPRS plus 67 (*divers bâtis*) as building; 64 (permanent above-ground
-  structure), 65 (artefacts), 66 (virtual points) ignored.
+- ``asprs``: the class map's own codes, which are ASPRS codes (LAS 1.4 R15: 2 ground; 3, 4, 5 vegetation;
+  6 building; 9 water; 17 bridge deck; the default map also reads IGN's 67 as building).
+- ``ign``: IGN LiDAR HD: the ASPRS codes plus 67 (*divers bâtis*) read as 6 (building); 64 (permanent
+  above-ground structure), 65 (artefacts), 66 (virtual points) ignored.
 - ``ahn``: AHN (the Netherlands): 1 holds vegetation *and* everything else, so it is ignored
-  (never a negative); 26 (civil structure: bridges, viaducts) is bridge.
+  (never a negative); 26 (civil structure: bridges, viaducts) is read as 17 (bridge deck).
 - ``ground``: files whose only reliable label is ground (2): everything else ignored.
+
+Survey sources are read through the class map's ASPRS codes (``AS_ASPRS``), so a custom ``[classes]``
+table works with each of them; benchmark datasets' tables (``fgcloud convert``) are matched by class name.
 """
 
 from __future__ import annotations
@@ -69,6 +73,8 @@ class ClassMap:
         write_codes = tuple(int(c) for c in d["write_codes"])
         if not names:
             raise ValueError("a class map needs at least one class name")
+        if len({n.lower() for n in names}) != len(names):
+            raise ValueError(f"class names must differ (ignoring case): {', '.join(names)}")
         if len(write_codes) != len(names):
             raise ValueError(f"{len(names)} classes but {len(write_codes)} written codes")
         if any(not 0 <= c <= 255 for c in list(codes) + list(write_codes)):
@@ -81,20 +87,23 @@ class ClassMap:
         """This map with a data source's own code table (``SOURCE_CODES``) for training/evaluation.
 
         ``asprs`` is the map itself: its ``codes`` are ASPRS codes (a ``[classes]`` table of a training
-        config says which code is which of its classes). Another source's table is matched to the
-        classes by name, ignoring case; a source that labels none of them is an error, not a file
-        whose every point is silently ignored."""
+        config says which code is which of its classes). A survey source's codes (``AS_ASPRS``) are read
+        as the ASPRS codes they stand for, through the map; a benchmark dataset's table is matched to the
+        classes by name, ignoring case. A source that labels none of them is an error, not a file whose
+        every point is silently ignored."""
         known = class_sources()
         if source not in known:
             raise OptionError(f"unknown class source {source!r}: use one of {', '.join(known)}")
         if source == "asprs":
             return self
-        table = known[source]
-        index = {name.lower(): i for i, name in enumerate(self.names)}
-        codes = {code: index[name.lower()] for code, name in table.items() if name.lower() in index}
+        if source in AS_ASPRS:  # a survey's codes: read as the ASPRS codes they stand for, through this map
+            codes = {code: self.codes[asprs] for code, asprs in AS_ASPRS[source].items() if asprs in self.codes}
+        else:  # a benchmark dataset's table names its classes: matched to this map's by name
+            index = {name.lower(): i for i, name in enumerate(self.names)}
+            codes = {code: index[name.lower()] for code, name in known[source].items() if name.lower() in index}
         if not codes:
-            raise OptionError(f"class source {source!r} labels {', '.join(sorted(set(table.values())))}: none of "
-                              f"them is one of the model's classes ({', '.join(self.names)})")
+            raise OptionError(f"class source {source!r} labels {', '.join(sorted(set(known[source].values())))}: "
+                              f"none of them is one of the model's classes ({', '.join(self.names)})")
         return ClassMap(self.names, codes, self.write_codes)
 
 
@@ -111,6 +120,15 @@ SOURCE_CODES: dict[str, dict[int, str]] = {
     "ign": {**_ASPRS, 67: "building"},
     "ahn": {2: "ground", 6: "building", 9: "water", 26: "bridge"},
     "ground": {2: "ground"},
+}
+
+
+#: the survey sources' codes as the ASPRS codes they stand for (``ClassMap.for_source`` reads them through the
+#: map's own ASPRS codes, so a custom ``[classes]`` table works with every source); a code not listed is ignored
+AS_ASPRS: dict[str, dict[int, int]] = {
+    "ign": {**{code: code for code in range(64)}, 67: 6},  # ASPRS, and 67 (divers bâtis) as building
+    "ahn": {2: 2, 6: 6, 9: 9, 26: 17},
+    "ground": {2: 2},
 }
 
 

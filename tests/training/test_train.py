@@ -250,7 +250,31 @@ def test_a_custom_class_map_trains_on_its_own_codes():
     for code, cls in cmap.codes.items():
         assert ((labels == cls) == (codes == code)).all() and (codes == code).sum() > 1000
     assert (labels[codes == 1] == -1).all()
-    # another source's table is matched to the classes by name, whatever the case
-    assert cmap.for_source("ign").codes == {2: 0}
+    # a survey source's codes are read as the ASPRS codes they stand for, through the map's own codes
+    ign = load_labelled(house, cmap, source="ign", feature_set="v3").labels
+    assert (ign == labels).all()
+    assert cmap.for_source("ign").codes == {2: 0, 5: 1, 6: 2, 67: 2}  # IGN's 67 is a building
+    assert cmap.for_source("ahn").codes == {2: 0, 6: 2}  # AHN's 1 holds vegetation: never read
     with pytest.raises(OptionError, match="none of them is one of the model's classes"):
         ClassMap.from_dict({"names": ["Tree"], "codes": {5: 0}, "write_codes": [5]}).for_source("ahn")
+    with pytest.raises(ValueError, match="must differ"):
+        ClassMap.from_dict({"names": ["Ground", "ground"], "codes": {2: 0}, "write_codes": [2, 2]})
+
+
+def test_a_source_that_labels_none_of_the_classes_stops_the_config(tmp_path):
+    """A validation file whose source labels none of the classes used to fail at the first validation, after
+    hours of training; now the config is refused when it is read."""
+    house = shared("als/au/house.laz")
+    cfg = write_config(tmp_path, extra="")
+    text = cfg.read_text().replace(f'val = ["{SAMPLE}"]', f'val = [{{ path = "{house}", source = "ahn" }}]')
+    cfg.write_text(text + '[classes]\nnames = ["Tree"]\nwrite_codes = [5]\ncodes = { "5" = 0 }\n')
+    with pytest.raises(OptionError, match="house.laz: class source 'ahn'.*none of them"):
+        load_config(cfg)
+    res = runner.invoke(app, ["train", "--config", str(cfg)])
+    assert res.exit_code == 2 and not (tmp_path / "run").exists()
+
+
+def test_an_empty_init_is_an_error_not_a_run_from_scratch(tmp_path):
+    cfg = write_config(tmp_path)
+    res = runner.invoke(app, ["train", "--config", str(cfg), "--init", ""])
+    assert res.exit_code == 2 and "--init is empty" in res.output and not (tmp_path / "run").exists()

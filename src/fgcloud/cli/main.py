@@ -998,9 +998,10 @@ def evaluate(
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
-    source: Annotated[Optional[str], typer.Option("--source", help="The files' class codes: asprs (default), ign "
-                                                  "(67 = building), ahn (1 ignored, 26 = bridge), ground (only 2 "
-                                                  "scored).")] = None,
+    source: Annotated[Optional[str], typer.Option("--source", help="The files' class codes: asprs (default: the "
+                                                  "model's own class map; the shipped ones also read IGN's 67 as "
+                                                  "building), ign (67 = building, 64-66 ignored), ahn (1 ignored, "
+                                                  "26 = bridge), ground (only 2 scored).")] = None,
     protocol: Annotated[Optional[ProtocolName], typer.Option(
         "--protocol", help="Score as a benchmark does (files from fgcloud convert; docs/datasets.md): its classes "
         "and metrics, e.g. semantickitti: mIoU over the 19 classes, 0 ignored.")] = None,

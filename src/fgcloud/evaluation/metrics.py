@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from fgcloud.classes import ClassMap
+from fgcloud.errors import FgcloudError
 
 
 def confusion(truth: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
@@ -69,7 +70,8 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
             for start, records in (tiled.stores[0].chunks(1 << 20) if tiled.n_points else ()):
                 part = np.asarray(pred[start : start + len(records)], dtype=np.int64)
                 if (part == unpredicted).any():  # a point no tile predicted must not score as class 0
-                    raise RuntimeError(f"{cloud.name}: {int((part == unpredicted).sum())} points were not predicted")
+                    raise FgcloudError(f"{cloud.name}: internal error: {int((part == unpredicted).sum())} points "
+                                       "were not predicted; please report it")
                 file_cm += confusion(cmap.to_model(np.asarray(records.classification)), part, n)
             del pred
             cm += file_cm

@@ -36,8 +36,9 @@ PRETRAINED = {
 DEFAULT = "fgnet-v0-ign"
 
 
-def resolve_weights(name_or_path: str | None) -> str:
-    """A registered name (or None: the default) as its file in the installed package; else the path."""
+def resolve_weights(name_or_path: str | None, option: str = "--weights") -> str:
+    """A registered name (or None: the default) as its file in the installed package; else the path.
+    ``option`` names the option the value came from, in errors."""
     if name_or_path is None:
         return str(PRETRAINED[DEFAULT].path())
     if name_or_path in PRETRAINED:
@@ -45,7 +46,7 @@ def resolve_weights(name_or_path: str | None) -> str:
     if not name_or_path.strip():  # `-w ""`, `-w "$UNSET"`: not the current folder
         from fgcloud.errors import OptionError
 
-        raise OptionError(f"--weights is empty: give a weights file or a shipped model's name ({', '.join(PRETRAINED)})")
+        raise OptionError(f"{option} is empty: give a weights file or a shipped model's name ({', '.join(PRETRAINED)})")
     if name_or_path and not Path(name_or_path).suffix and "/" not in name_or_path and not Path(name_or_path).exists():
         from fgcloud.errors import InputError
 

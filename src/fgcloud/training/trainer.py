@@ -155,6 +155,7 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     for file, source in cfg.sources.items():
         if source not in known:
             raise OptionError(f"{path}: {file}: unknown class source {source!r} (use {', '.join(known)})")
+    checked_class_map(cfg, f"{path}: ")
     if cfg.centres not in ("point", "class"):
         raise OptionError(f"{path}: centres must be 'point' or 'class' (got {cfg.centres!r})")
     for name in ("single_return", "intensity_drop", "intensity_jitter"):
@@ -201,6 +202,21 @@ def domain_stats(block: np.ndarray, density: float, intensity_scale: float) -> d
 
 #: ASPRS low vegetation (IGN too): a file holding it tells low plants from ground
 LOW_VEGETATION = 3
+
+
+def checked_class_map(cfg: TrainConfig, where: str = "") -> ClassMap:
+    """The config's class map, checked: a valid ``[classes]`` table, and every train and validation file's
+    source labelling at least one of its classes (else that file would train or score nothing, silently)."""
+    try:
+        class_map = ClassMap.from_dict(cfg.class_map)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise OptionError(f"{where}[classes]: {exc}") from None
+    for file in cfg.train + cfg.val:
+        try:
+            class_map.for_source(cfg.source(file))
+        except OptionError as exc:
+            raise OptionError(f"{where}{file}: {exc}") from None
+    return class_map
 
 
 def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, seed: int = 0, *,
@@ -430,7 +446,7 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    class_map = ClassMap.from_dict(cfg.class_map)
+    class_map = checked_class_map(cfg)
     out_dir = Path(cfg.out_dir)
     if not resume and not force and any((out_dir / n).exists() for n in ("last.pt", "final.pt")):
         raise OptionError(f"{out_dir}: holds a training run already; use --resume to continue it or --force to start "
@@ -459,11 +475,11 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
             rng = np.random.default_rng(cfg.seed + start_epoch)
         swa = state.get("swa_sum")
         log(f"resumed from {out_dir / 'last.pt'} at epoch {start_epoch}")
-    elif init:
+    elif init is not None:  # `--init ""` is an error, not a run from scratch
         from fgcloud.models.pretrained import resolve_weights
         from fgcloud.models.weights import read_checkpoint
 
-        init = resolve_weights(init)
+        init = resolve_weights(init, "--init")
         theirs = (read_checkpoint(init).get("config") or {}).get("feature_set", "v1")
         if theirs != model.cfg.feature_set:  # same shapes, another meaning of the inputs: refuse
             raise OptionError(f"--init {init}: its weights read feature set {theirs}, the config's model "
