@@ -27,7 +27,9 @@ def test_wheel_installs_and_segments_without_the_checkout(tmp_path):
     import zipfile
 
     names = zipfile.ZipFile(wheel).namelist()
-    assert "fgcloud/weights/fgnet-v0-ign.pt" in names and "fgcloud/weights/fgnet-v0-ign.onnx" in names and not any(n.startswith("tests/") for n in names)
+    for name in ("fgnet-v0-ign-dtm", "fgnet-v0-ign", "fgnet-v0-multi"):  # every shipped model and its export
+        assert f"fgcloud/weights/{name}.pt" in names and f"fgcloud/weights/{name}.onnx" in names
+    assert not any(n.startswith("tests/") for n in names)
     venv = tmp_path / "venv"
     assert run(sys.executable, "-m", "venv", venv).returncode == 0
     pip = venv / "bin" / "pip"

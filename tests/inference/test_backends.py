@@ -64,7 +64,7 @@ def test_a_checkpoint_on_backend_onnx_is_exported_in_memory(tmp_path):
     assert sorted(p.name for p in folder.iterdir()) == ["copy.onnx", "copy.pt"]
 
 
-@pytest.mark.parametrize("name", ["fgnet-v0-ign", "fgnet-v0-multi"])
+@pytest.mark.parametrize("name", ["fgnet-v0-ign-dtm", "fgnet-v0-ign", "fgnet-v0-multi"])
 def test_the_shipped_model_has_its_export_in_the_package(tmp_path, name):
     """Each shipped .onnx was exported from its checkpoint's exact bytes, so --backend onnx uses it at once
     (no 20 s export) and labels as torch does."""

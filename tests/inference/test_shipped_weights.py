@@ -21,6 +21,27 @@ def test_shipped_weights_load_and_describe_themselves():
     assert DEFAULT_WEIGHTS.stat().st_size < 10 * 2**20
     # what segment's out-of-range warning compares inputs with: its five training files' range
     assert state["inputs"]["domain"]["density"] == [8.25, 39.0] and len(state["training_data"]) == 5
+    assert state["inputs"]["feature_set"] == state["config"]["feature_set"] == "v3"  # the height above the DTM
+
+
+def test_the_default_transfers_better_than_the_first_ign_model():
+    """fgnet-v0-ign-dtm (the default since session 11) and fgnet-v0-ign come from the same five IGN files; the
+    height above the DTM instead of the 10 m cell minimum holds the IGN tile and does better elsewhere (card:
+    DK 0.455 vs 0.115, house 0.868 vs 0.730, IGN 77060_627755 0.920 vs 0.916)."""
+    from fgcloud.models.pretrained import DEFAULT, resolve_weights
+
+    assert DEFAULT == "fgnet-v0-ign-dtm"
+    files = {"dk": (shared("als/dk/1km_6171_727_decimated.las"), "asprs"), "house": (shared("als/au/house.laz"), "asprs"),
+             "ign": (shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz"), "ign")}
+    scores = {}
+    for name in ("fgnet-v0-ign-dtm", "fgnet-v0-ign"):
+        model, cmap, state = load_model(resolve_weights(name))
+        ground = (state.get("inputs") or {}).get("ground")
+        scores[name] = {k: evaluate_clouds(model, cmap, [open_cloud(p)], sources=[src], ground=ground)["miou"]
+                        for k, (p, src) in files.items()}
+    new, old = scores["fgnet-v0-ign-dtm"], scores["fgnet-v0-ign"]
+    assert new["dk"] > old["dk"] + 0.25 and new["house"] > old["house"] + 0.1, scores
+    assert new["ign"] >= 0.91 and old["ign"] >= 0.91, scores
 
 
 def test_sample_segmented_with_default_weights(tmp_path):
@@ -135,7 +156,7 @@ def test_a_misspelt_model_name_lists_the_shipped_ones(tmp_path):
     res = CliRunner().invoke(cli, ["segment", str(SAMPLE), "-o", str(tmp_path / "o.laz"), "-w", "fgnet-v0-mult"])
     assert res.exit_code == 2 and not (tmp_path / "o.laz").exists()
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "fgnet-v0-ign, fgnet-v0-multi" in lines[0], lines
+    assert len(lines) == 1 and "fgnet-v0-ign, fgnet-v0-ign-dtm, fgnet-v0-multi" in lines[0], lines
 
 
 @pytest.mark.parametrize("command", ["segment", "evaluate"])

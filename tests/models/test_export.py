@@ -115,7 +115,7 @@ def test_metadata_holds_what_a_runtime_needs(shipped, exported):
     meta = json.loads({p.key: p.value for p in proto.metadata_props}["fgcloud"])
     from fgcloud.inference.backends import sha256
 
-    assert meta == json.loads(json.dumps(metadata(model, state, "fgnet-v0-ign.pt", sha256(resolve_weights(None)))))
+    assert meta == json.loads(json.dumps(metadata(model, state, Path(resolve_weights(None)).name, sha256(resolve_weights(None)))))
     assert meta["fgcloud_version"] == __version__
     assert meta["class_map"]["names"] == ["ground", "vegetation", "building", "water", "bridge"]
     assert meta["feature_set"] == model.cfg.feature_set and meta["config"]["stages"] == model.cfg.stages

@@ -28,12 +28,15 @@ PRETRAINED = {
     "fgnet-v0-ign": Pretrained("fgnet-v0-ign", "fgnet-v0", "fgnet-v0-ign.pt", "v2",
                                ("ground", "vegetation", "building", "water", "bridge"),
                                "IGN LiDAR HD tiles (France), 8-39 pt/m2"),
+    "fgnet-v0-ign-dtm": Pretrained("fgnet-v0-ign-dtm", "fgnet-v0", "fgnet-v0-ign-dtm.pt", "v3",
+                                   ("ground", "vegetation", "building", "water", "bridge"),
+                                   "IGN LiDAR HD tiles (France), 8-39 pt/m2, with the height above the SMRF DTM"),
     "fgnet-v0-multi": Pretrained("fgnet-v0-multi", "fgnet-v0", "fgnet-v0-multi.pt", "v3",
                                  ("ground", "vegetation", "building", "water", "bridge"),
                                  "29 labelled ALS files from eight countries (France, the Netherlands, the US, "
                                  "Denmark, Canada, Australia, Poland, Afghanistan), 0.1-39 pt/m2"),
 }
-DEFAULT = "fgnet-v0-ign"
+DEFAULT = "fgnet-v0-ign-dtm"
 
 
 def resolve_weights(name_or_path: str | None, option: str = "--weights") -> str:
