@@ -32,6 +32,14 @@ def sample_block(n: int | None = None) -> np.ndarray:
     return block
 
 
+def sample_hag(block: np.ndarray) -> np.ndarray:
+    """The points' height above the sample's SMRF DTM (what the DTM feature sets read), in metres."""
+    from fgcloud.ground.dtm import GroundConfig, dtm_of_points
+
+    x, y, z = (np.asarray(block[c], np.float64) for c in ("x", "y", "z"))
+    return z - dtm_of_points(x, y, z, GroundConfig()).at(x, y)[0]
+
+
 def torch_layer(conv: FGConv, *args):
     conv.fused = False
     try:
@@ -46,7 +54,9 @@ def shipped_levels():
     model, _, _ = load_model(resolve_weights(None))
     model.eval()
     cfg = model.cfg
-    batch = to_tensors(prepare(sample_block(), cfg.stages, cfg.k, cfg.ratio, feature_set=cfg.feature_set, scale=300.0))
+    block = sample_block()
+    batch = to_tensors(prepare(block, cfg.stages, cfg.k, cfg.ratio, feature_set=cfg.feature_set, scale=300.0,
+                               hag=sample_hag(block)))
     levels = []
     with torch.inference_mode():
         feat = model.stem(batch["features"])
