@@ -26,6 +26,8 @@ from fgcloud.cli.convert import convert_cmd
 from fgcloud.cli.progress import say, stage_progress
 from fgcloud.errors import FgcloudError, InputError, OptionError
 from fgcloud.evaluation.protocols import ProtocolName
+from fgcloud.models.pretrained import DEFAULT as DEFAULT_MODEL
+from fgcloud.models.pretrained import PRETRAINED
 from fgcloud.runner.report import strict_json
 from fgcloud.runner.signals import Interrupted, install_signal_handlers, stop_signal
 
@@ -793,7 +795,7 @@ def benchmark(
 def segment(
     inputs: Inputs,
     output: Output,
-    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint, an .onnx from fgcloud export, or a shipped model's name (default: fgnet-v0-ign).")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help=f"Checkpoint, an .onnx from fgcloud export, or a shipped model's name ({', '.join(PRETRAINED)}; default: {DEFAULT_MODEL}).")] = None,
     device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
     write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
@@ -944,7 +946,7 @@ def train(
     """Train FG-Net on labelled files; checkpoints (weights + config + class map) in out_dir.
 
     \b
-    fgcloud train --config configs/ign-aerial.toml               # the shipped weights' recipe
+    fgcloud train --config configs/ign-aerial-v3-seed1.toml      # the default weights' recipe
     fgcloud train --config configs/multi-country.toml --resume   # continue from out_dir/last.pt, exactly
     fgcloud train --config my.toml --init fgnet-v0-ign --epochs 10 --out runs/finetune
     """
@@ -966,7 +968,7 @@ def export_cmd(
     format_: Annotated[ExportFormat, typer.Option("--format", help="onnx (onnxruntime, C++, GPU servers) or "
                                                   "torchscript (torch.jit.load, libtorch).")] = ExportFormat.onnx,
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint or a shipped model's name "
-                                                   "(default: fgnet-v0-ign).")] = None,
+                                                   f"(default: {DEFAULT_MODEL}).")] = None,
     force: Force = False,
     quiet: Quiet = False,
 ) -> None:
@@ -994,7 +996,7 @@ def export_cmd(
 @cli_errors
 def evaluate(
     files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ/PLY files, folders or quoted globs.")],
-    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Checkpoint or .onnx export (default: the shipped weights).")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", "-w", help=f"Checkpoint, an .onnx export or a shipped model's name (default: {DEFAULT_MODEL}).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
