@@ -49,6 +49,8 @@ FEATURE_SETS = {
 #: feature sets whose ``hag`` is the height above the DTM (``prepare(..., hag=...)``)
 DTM_FEATURE_SETS = ("v3",)
 HAG_CELL = 10.0
+#: metres below the DTM from which a point is low noise to the sampling chain (SMRF's low_noise is 2 m)
+LOW_NOISE_DEPTH = 3.0
 
 
 def intensity_scale(intensity: np.ndarray | None = None, histogram: np.ndarray | None = None) -> float:
@@ -245,7 +247,10 @@ def prepare(block: np.ndarray, stages: int, k: int, ratio: int, labels: np.ndarr
     """
     xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
     xyz = (xyz - xyz.min(axis=0)).astype(np.float32) if len(xyz) else xyz.astype(np.float32)
-    chain = build_chain(xyz, ratios=(ratio,) * (stages - 1), k=k, method=method, seed=seed, ids=block["index"])
+    # points far below the DTM (low noise) are labelled but never context (sampling.chain's docstring)
+    below = None if hag is None else np.asarray(hag) < -LOW_NOISE_DEPTH
+    chain = build_chain(xyz, ratios=(ratio,) * (stages - 1), k=k, method=method, seed=seed, ids=block["index"],
+                        exclude=below)
     radius = []
     for lvl, nbr in enumerate(chain.neighbors):
         pts = chain.xyz[lvl]
