@@ -10,7 +10,8 @@ The cropped points are streamed into an uncompressed LAS file in a private work 
 the cloud), in their original order and with every attribute byte as read, and the command runs on
 that file as it would on a piped stdin: same header, VLRs and extra bytes, and the outputs keep the
 original name, format and identity (so ``-o`` can still not overwrite the input). A COPC input is read
-through its octree: only the nodes whose cube meets the crop are decoded.
+through its octree: only the nodes whose cube meets the crop are decoded, after the octree's index has
+been checked against the file (``io/copc_index.py``: a lying index is an error, never a wrong crop).
 """
 
 from __future__ import annotations
@@ -272,37 +273,27 @@ def _candidates(cloud, crop: Crop) -> Iterator[laspy.ScaleAwarePointRecord]:
     yield from cloud.chunks()
 
 
-def copc_nodes_for(reader, box: tuple[float, float, float, float]) -> list:
-    """The octree nodes of an open ``laspy.CopcReader`` whose cube meets ``box`` in xy, in file order."""
-    from laspy.copc import Bounds, load_octree_for_query
-
-    big = 1e300  # every z: a header's z bounds can be wrong, the cube's are what the nodes use
-    query = Bounds(mins=np.array([box[0], box[1], -big]), maxs=np.array([box[2], box[3], big]))
-    nodes = load_octree_for_query(reader.source, reader.copc_info, reader.root_page, query_bounds=query)
-    return sorted((n for n in nodes if n.point_count > 0), key=lambda n: n.offset)
-
-
 def _copc_nodes(cloud, crop: Crop) -> Iterator[laspy.ScaleAwarePointRecord]:
+    """The points of the octree nodes whose cube meets the crop's box, ~COPC_BATCH_POINTS at a time: the
+    index checked against the file first, every decoded point against its node's cube (``io/copc_index.py``)."""
+    from fgcloud.io.copc_index import CopcIndex
     from fgcloud.io.reader import reraise_as_input_error
 
     with reraise_as_input_error(cloud.name, "cannot read the COPC octree"):
-        reader = laspy.CopcReader.open(str(cloud.path))
-    with reader:
-        with reraise_as_input_error(cloud.name, "cannot read the COPC octree"):
-            nodes = copc_nodes_for(reader, crop.box())
+        index = CopcIndex.open(cloud)
+    with index:
+        nodes = index.nodes_meeting(crop.box())
         batch: list = []
         count = 0
         for node in nodes + [None]:
             if node is not None:
                 batch.append(node)
-                count += node.point_count
+                count += node.count
             if batch and (node is None or count >= COPC_BATCH_POINTS):
                 with reraise_as_input_error(cloud.name, "corrupt COPC node"):
-                    # laspy's own reading of a node list (sorted by offset, contiguous runs in one read)
-                    points = reader._fetch_and_decompress_points_of_nodes(batch)
-                yield cloud.record(points.array)
+                    records = index.decode(batch)
+                yield cloud.record(records)
                 batch, count = [], 0
-
 
 
 def meets(cloud, crop: Crop) -> bool:
