@@ -182,3 +182,77 @@ def test_a_file_rewritten_during_a_pass_is_named_as_changed(tmp_path):
     with pytest.raises(Exception, match="changed while being read"):
         for _ in chunks:
             pass
+
+
+# -- a file replaced by one of the same size and modification time (issue 32, item 6) ------------------------
+def _same_size_and_mtime(src, data: bytes, at: int, in_place: bool) -> None:
+    """Change one byte of ``src`` at ``at``, keeping its size and modification time: renamed over it (a new
+    inode) or rewritten in place."""
+    st = os.stat(src)
+    changed = bytearray(data)
+    changed[at] ^= 0xFF
+    if in_place:
+        with open(src, "r+b") as f:
+            f.seek(at)
+            f.write(changed[at:at + 1])
+    else:
+        other = src.with_name("other" + src.suffix)
+        other.write_bytes(bytes(changed))
+        os.replace(other, src)
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert os.stat(src).st_size == st.st_size and os.stat(src).st_mtime_ns == st.st_mtime_ns
+
+
+@pytest.mark.parametrize("in_place", [False, True])
+def test_a_file_replaced_by_one_of_the_same_size_and_mtime_is_an_error(tmp_path, in_place):
+    """Renamed over the input (another inode) or rewritten in place past its first 64 KiB (another ctime):
+    size and modification time alone said it was the same file, and its points were mixed into the output."""
+    import time
+
+    src = tmp_path / "in.las"
+    data = (FIXTURES / "warsaw_small.las").read_bytes()
+    assert len(data) > (64 << 10) + 1000  # the change lies past the hashed head
+    src.write_bytes(data)
+    store = RecordStore(open_cloud(src), None)
+    assert sum(len(r) for _, r in store.chunks(1000)) == store.cloud.point_count
+    time.sleep(0.05)  # past the kernel's timestamp granularity (a jiffy): the rewrite gets another ctime
+    _same_size_and_mtime(src, data, len(data) - 7, in_place)
+    with pytest.raises(Exception, match="changed while being read"):
+        next(iter(store.chunks(1000)))
+
+
+def test_a_rewrite_that_keeps_every_stat_field_is_caught_by_the_content_hash(tmp_path, monkeypatch):
+    """A filesystem whose times are too coarse to differ: the hash of the header and first points still does."""
+    import types
+
+    src = tmp_path / "in.las"
+    data = (FIXTURES / "warsaw_small.las").read_bytes()
+    src.write_bytes(data)
+    frozen = os.stat(src)
+    monkeypatch.setattr(tiled_module, "os", types.SimpleNamespace(fstat=lambda fd: frozen))  # every stat the same
+    store = RecordStore(open_cloud(src), None)
+    assert sum(len(r) for _, r in store.chunks(1000)) == store.cloud.point_count
+    _same_size_and_mtime(src, data, 1000, in_place=True)  # a point record inside the first 64 KiB
+    with pytest.raises(Exception, match="changed while being read"):
+        next(iter(store.chunks(1000)))
+
+
+def test_a_file_rewritten_during_the_caching_pass_is_an_error(tmp_path, monkeypatch):
+    """The pass that writes the record cache is checked too: a rewrite during it would be in the cache."""
+    from fgcloud.io.reader import PointCloud
+
+    src = tmp_path / "in.laz"
+    data = (FIXTURES / "test_noepsg_043500_629205_IGN69.laz").read_bytes()
+    src.write_bytes(data)
+    cloud = open_cloud(src)
+    original = PointCloud.chunks
+
+    def rewritten_after_the_first(self, chunk_size=1_000_000):
+        for k, records in enumerate(original(self, 1000)):
+            yield records
+            if k == 0:
+                _same_size_and_mtime(src, data, 30, in_place=True)  # the header's system identifier
+
+    monkeypatch.setattr(PointCloud, "chunks", rewritten_after_the_first)
+    with pytest.raises(Exception, match="changed while being read"):
+        TiledCloud.build([cloud], tmp_path, tile_points=1000, halo=1.0)

@@ -17,6 +17,7 @@ back to the original order.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -64,6 +65,9 @@ SPILL_DTYPE = np.dtype(
 
 #: records a tile load reads and decodes at a time
 LOAD_CHUNK = 1 << 16
+#: bytes of an input hashed into its stamp (``_stamp``), read before and after every pass that reads it again:
+#: the header, the VLRs and the first points or LAZ chunk, cheap next to a pass
+STAMP_BYTES = 64 << 10
 
 #: Work-folder bytes a run may need per point after pass 1 (spill with a generous halo, result columns,
 #: an output): the record cache of a compressed input is made only if it fits beside them.
@@ -214,8 +218,8 @@ class RecordStore:
 
     def _check_unchanged(self) -> None:
         if _stamp(self.cloud) != self._stamp:
-            raise InputError(f"{self.cloud.name}: changed while being read (its size or modification time is not "
-                             "what it was when the run began)")
+            raise InputError(f"{self.cloud.name}: changed while being read (replaced or rewritten: its inode, size, "
+                             "times or first bytes are not what they were when the run began)")
 
     def read(self, start: int, count: int) -> laspy.ScaleAwarePointRecord:
         if self.decodes:
@@ -235,7 +239,7 @@ class RecordStore:
         """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time.
 
         A pass that reads the input file again checks, before and after, that the file is the one the
-        run began with (size and modification time): a file rewritten between passes is refused, not mixed."""
+        run began with (``_stamp``): a file replaced or rewritten between passes is refused, not mixed."""
         if self.rereads:
             self._check_unchanged()
         if self.decodes:
@@ -259,12 +263,19 @@ def _gb(size: float) -> str:
     return f"{size / 1e9:.1f} GB" if size >= 1e8 else f"{size / 1e6:.1f} MB"
 
 
-def _stamp(cloud: PointCloud) -> tuple[int, int] | None:
+def _stamp(cloud: PointCloud) -> tuple | None:
+    """What tells the input file from another or from itself rewritten, cheaply: its device and inode (a
+    file renamed over it), size, modification and status-change times in ns (``os.utime`` can set the first
+    back, not the second), and a hash of its first STAMP_BYTES (the header, the VLRs and the first points:
+    what a filesystem with coarse timestamps could miss). None if it cannot be read."""
     try:
-        st = os.stat(cloud.path)
+        with open(cloud.path, "rb") as f:
+            st = os.fstat(f.fileno())
+            head = f.read(STAMP_BYTES)
     except OSError:
         return None
-    return st.st_size, st.st_mtime_ns
+    digest = hashlib.blake2b(head, digest_size=16).digest()
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns, digest
 
 
 def metric_factors(cloud: PointCloud) -> tuple[float, float]:
@@ -474,6 +485,8 @@ class TiledCloud:
                         self.intensity_histogram[0] += len(rec)
                     if progress:
                         progress("read", len(rec))
+                if not cloud.in_memory and not cloud.direct_records:
+                    store._check_unchanged()  # a file rewritten during this pass would be in the cache and the plan
             finally:
                 if out is not None:
                     out.close()
