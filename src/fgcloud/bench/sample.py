@@ -123,7 +123,7 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
-def run(inputs, sizes: list[int], repeat: int = 1, peer: bool = True, plot: str | None = None) -> dict:
+def run(inputs, sizes: list[int], repeat: int = 1, peer: bool = True) -> dict:
     rows = []
     status = peer_status(peer)
     methods = [m for m in METHODS if status["status"] == "timed" or not m.startswith("open3d")]
@@ -141,12 +141,13 @@ def run(inputs, sizes: list[int], repeat: int = 1, peer: bool = True, plot: str 
             rows.append(best)
     result = {"stage": "sample", "unit": "s per 1e6 points", "rounds": ROUNDS, "factor": FACTOR,
               "inputs": [str(p) for p in inputs], "peer": status, "rows": rows}
-    if plot:
-        _plot(result, plot)
     return result
 
 
-def _plot(result: dict, path: str) -> None:
+def plot_png(result: dict) -> bytes:
+    """Time and memory against the point count, log-log, as a PNG (the command commits it like any output)."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -163,7 +164,10 @@ def _plot(result: dict, path: str) -> None:
     a.grid(True, which="both", alpha=0.3)
     b.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
+    plt.close(fig)
+    return png.getvalue()
 
 
 if __name__ == "__main__":

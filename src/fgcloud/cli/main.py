@@ -202,9 +202,9 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
                 rep = single(clouds, progress, mode == "merge")
             else:
                 if report is not None:
-                    from fgcloud.io.writer import check_target
+                    from fgcloud.io.writer import Target, check_outputs
 
-                    check_target(report, clouds, force, what="--report")
+                    check_outputs([Target(str(report), "--report", "report")], clouds, force, beside=[output])
                 runner = None
                 if _v(executor) == "dask":
                     from fgcloud.runner.executor import DaskExecutor
@@ -732,6 +732,7 @@ def benchmark(
     end_to_end: Annotated[bool, typer.Option("--end-to-end", help="Also time the whole command on a LAZ file.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="sample: write a log-log PNG of time and memory.")] = None,
+    force: Force = False,
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model for the network stages (default: shipped).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
@@ -750,6 +751,8 @@ def benchmark(
     """
     from fgcloud.bench.common import SAMPLE, default_inputs
 
+    if plot is not None and stage is not BenchStage.sample:
+        raise OptionError(f"--plot {plot}: the plot is of the sampling sweep: give --stage sample")
     if stage not in (BenchStage.filter, BenchStage.sample):
         from fgcloud.bench import pipeline
 
@@ -772,6 +775,7 @@ def benchmark(
     for p in paths:
         if not p.exists():
             raise OptionError(f"--input {p}: no such file")
+    _check_plot(plot, paths, force)
     sizes = list(points) if points else [100_000, 1_000_000]
     if stage is BenchStage.filter:
         from fgcloud.bench import filter as bench
@@ -780,7 +784,9 @@ def benchmark(
     else:
         from fgcloud.bench import sample as bench_sample
 
-        result = bench_sample.run(paths, sizes, repeat=repeat, peer=peer, plot=str(plot) if plot else None)
+        result = bench_sample.run(paths, sizes, repeat=repeat, peer=peer)
+        if plot is not None:
+            _write_png(plot, bench_sample.plot_png(result), force)
     if as_json:
         sys.stdout.write(strict_json(result))
     else:
@@ -847,7 +853,7 @@ def segment(
     params.pop("preview")
     run = segment_config(params)
     if preview is not None:
-        _check_preview(preview, output, force)
+        _check_preview(preview, inputs, output, report, force)
     rep = execute("segment", [("segment", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
                   retries=retries, crop=parse_crop(bounds, polygon),
@@ -867,24 +873,29 @@ def segment(
             f"{t['total']:.1f} s ({t['total'] / n * 1e5:.3f} s per 1e5 points; network {t['network'] / n * 1e5:.3f})")
 
 
-def _check_preview(preview: str, output: str, force: bool) -> None:
-    from fgcloud.io.writer import check_target
+def _check_preview(preview: str, inputs: list[str], output: str, report: Path | None, force: bool) -> None:
+    """--preview with the run's other outputs, before any work (-o is checked where it is written: a
+    file, or a catalog's folder, so here it is only kept apart from the others)."""
+    from fgcloud.io.writer import Target, check_outputs
     from fgcloud.preview import check_png_target
 
     check_png_target(preview, stdout=False)
     if output == "-":
         raise OptionError("--preview needs -o FILE (it draws the written output, which -o - does not keep)")
-    check_target(preview, [], force, what="--preview")
+    targets = [Target(preview, "--preview", "png")]
+    if report is not None:
+        targets.append(Target(str(report), "--report", "report"))
+    check_outputs(targets, expand_inputs(inputs), force, beside=[output])
 
 
 def _write_preview(files: list[str], target: str, by: str, size: int, force: bool, quiet: bool, command: str,
                    crop=None, tmp_dir: str | None = None, class_dim: str = "classification") -> None:
     from fgcloud.io import open_clouds
-    from fgcloud.io.writer import OutputSet, check_target
+    from fgcloud.io.writer import OutputSet, Target, check_outputs
     from fgcloud.preview import render
 
     with open_clouds(files, tmp_dir, crop=crop, skip_outside=len(files) > 1) as clouds:
-        check_target(target, clouds, force, what="" if command == "preview" else "--preview")
+        check_outputs([Target(target, "" if command == "preview" else "--preview", "png")], clouds, force)
         if crop is not None and not sum(c.point_count for c in clouds):
             raise InputError(clouds[0].warnings[-1] if len(clouds) == 1 else
                              f"no point of the {len(clouds)} inputs lies inside {crop.describe()}")
@@ -1000,6 +1011,7 @@ def evaluate(
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --plot.")] = False,
     source: Annotated[Optional[str], typer.Option("--source", help="The files' class codes: asprs (default: the "
                                                   "model's own class map; the shipped ones also read IGN's 67 as "
                                                   "building), ign (67 = building, 64-66 ignored), ahn (1 ignored, "
@@ -1029,6 +1041,7 @@ def evaluate(
 
     crop = parse_crop(bounds, polygon)
     files = expand_inputs(files)  # folders and quoted globs, as every command takes them
+    _check_plot(plot, files, force)
     proto = protocols.protocol(protocol.value) if protocol else None
     if proto and source not in (None, proto.dataset):
         raise OptionError(f"--source {source}: --protocol {proto.name} reads the files' {proto.dataset} codes")
@@ -1054,7 +1067,7 @@ def evaluate(
     if plot:
         from fgcloud.cli.render import plot_confusion
 
-        plot_confusion(res, plot)
+        _write_png(plot, plot_confusion(res), force)
     if as_json:
         sys.stdout.write(strict_json(res))
     else:
@@ -1063,6 +1076,25 @@ def evaluate(
         render_scores(res)
         if proto:
             render_protocol(res["protocol"])
+
+
+def _check_plot(plot: Path | None, inputs: list, force: bool) -> None:
+    """--plot is checked as every output is, before any work."""
+    from fgcloud.io.writer import Target, check_outputs
+
+    if plot is None:
+        return
+    if str(plot) == "-":
+        raise OptionError("--plot -: the plot is a file; stdout carries the results")
+    check_outputs([Target(str(plot), "--plot", "png")], inputs, force)
+
+
+def _write_png(target: Path, png: bytes, force: bool) -> None:
+    """A plot committed as every output is: a temporary file beside it, moved onto it when complete."""
+    from fgcloud.io.writer import OutputSet
+
+    with OutputSet(force) as outputs:
+        outputs.add_bytes(target, png)
 
 
 def _quiet_libraries() -> None:

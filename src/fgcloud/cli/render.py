@@ -114,7 +114,10 @@ def render_scores(res: dict) -> None:
         out.print(t)
 
 
-def plot_confusion(res: dict, path) -> None:
+def plot_confusion(res: dict) -> bytes:
+    """The confusion matrix, row-normalised, as a PNG (the command commits it like any output)."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,7 +136,10 @@ def plot_confusion(res: dict, path) -> None:
                     color="white" if norm[i, j] > 0.5 else "black")
     ax.set(xlabel="prediction", ylabel="truth", title=f"OA {res['oa']:.3f}  mIoU {res['miou']:.3f}")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=120)
+    plt.close(fig)
+    return png.getvalue()
 
 
 def render_pipeline(result: dict) -> None:

@@ -143,10 +143,77 @@ def open_sink(dest: BinaryIO, out: OutputHeader, fmt: str) -> PointSink:
     return LasSink(dest, out.layout, out.point_format, out.added, compress=fmt == "laz")
 
 
-def check_target(target: str | Path, inputs: Sequence[PointCloud], force: bool, what: str = "") -> None:
-    """Refuse to overwrite an input (also through stdin/stdout redirections), a node that is not a
-    regular file, or an existing output without ``force``."""
-    identities = {c.identity for c in inputs if c.identity is not None}
+@dataclass(frozen=True)
+class Target:
+    """One path a command writes, and what kind of file it is.
+
+    ``option`` is how the user named it (``--report``, ``--plot``; empty for ``-o``), so that an
+    error reads as the command line did. ``kind`` decides the suffix: ``points`` (.las, .laz,
+    .copc.laz, .ply), ``png`` (a plot or preview), ``report`` (JSON: any name but a point cloud's or
+    an image's).
+    """
+
+    path: str
+    option: str = ""
+    kind: str = "points"
+
+    @property
+    def label(self) -> str:
+        return f"{self.option} {self.path}" if self.option else self.path
+
+
+IMAGE_SUFFIXES = (".png",)
+
+
+def check_kind(target: Target) -> None:
+    """Refuse a name whose suffix says another kind of file than the one written there."""
+    if target.path == STDIO:
+        return  # whether an option may go to stdout is the option's own rule
+    name = target.path.lower()
+    if target.kind == "points":
+        check_suffix(target.path)
+    elif target.kind == "png" and not name.endswith(".png"):
+        raise OutputError(f"{target.label}: a PNG image: give a .png file name")
+    elif target.kind == "report" and (Path(name).suffix.lstrip(".") in FORMATS or name.endswith(IMAGE_SUFFIXES)):
+        raise OutputError(f"{target.label}: the report is JSON, the name says a point cloud or an image: give it "
+                          "a .json name")
+
+
+def check_outputs(targets: Sequence[Target], inputs: Sequence[PointCloud | str | os.PathLike], force: bool,
+                  beside: Sequence[str | Path] = ()) -> None:
+    """The one check of every path a run writes, before any work: each passes :func:`check_target`,
+    no two (nor one and a ``beside`` output checked where it is written, such as a catalog's folder)
+    are the same file, and each has its kind's suffix. ``inputs`` are opened clouds or paths."""
+    for target in targets:
+        check_target(target.path, inputs, force, target.option)
+    check_distinct([t.path for t in targets] + [str(b) for b in beside])
+    for target in targets:
+        check_kind(target)
+
+
+def _identities(inputs: Sequence[PointCloud | str | os.PathLike]) -> set[tuple[int, int]]:
+    """(device, inode) of every input: an opened cloud's own, or a path's (through symlinks and ``..``)."""
+    found = set()
+    for source in inputs:
+        if not isinstance(source, (str, os.PathLike)):
+            if source.identity is not None:
+                found.add(source.identity)
+            continue
+        try:
+            st = os.fstat(0) if str(source) == STDIO else os.stat(source)
+        except OSError:
+            continue  # a missing input is the reader's error to report
+        if stat.S_ISREG(st.st_mode):
+            found.add((st.st_dev, st.st_ino))
+    return found
+
+
+def check_target(target: str | Path, inputs: Sequence[PointCloud | str | os.PathLike], force: bool,
+                 what: str = "") -> None:
+    """Refuse to overwrite an input (by device and inode, also through stdin/stdout redirections,
+    symbolic links, ``..`` and hard links), a symbolic link, a node that is not a regular file, or
+    an existing output without ``force``. ``inputs`` are opened clouds or paths."""
+    identities = _identities(inputs)
     if str(target) == STDIO:
         st = os.fstat(1)
         if stat.S_ISREG(st.st_mode) and (st.st_dev, st.st_ino) in identities:
@@ -154,6 +221,10 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud], force: bool, 
         return
     label = f"{what} {target}" if what else str(target)
     path = Path(target)
+    if path.is_symlink():
+        # replacing the link would surprise whoever made it, and a plotting library writes through it
+        raise OutputError(f"{label}: is a symbolic link; fgcloud neither writes through nor replaces one: give the "
+                          "file's own path")
     if path.exists():
         st = path.stat()
         if (st.st_dev, st.st_ino) in identities:
@@ -163,8 +234,6 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud], force: bool, 
                               "redirect stdout instead")
     if path.is_dir():
         raise OutputError(f"{label}: is a directory; give a file name")
-    if path.is_symlink() and not path.exists():
-        raise OutputError(f"{label}: is a dangling symbolic link; remove it or give another name")
     if path.exists() and not force:
         raise OutputError(f"{label}: exists; use --force to overwrite it")
     if not path.parent.exists():
@@ -174,7 +243,7 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud], force: bool, 
 
 
 def check_distinct(targets: Sequence[str | Path | None]) -> None:
-    """Refuse two outputs of one run (points, rejected points, report) on the same file."""
+    """Refuse two outputs of one run (points, rejected points, report, preview) on the same file."""
     seen: dict[str, str] = {}
     for t in targets:
         if t is None or str(t) == STDIO:

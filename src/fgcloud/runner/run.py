@@ -1,8 +1,9 @@
 """``Run``: what every command that writes files shares, in one place.
 
 Before any work: every output (points, rejected points, the JSON report) is checked against the
-inputs and the others (never an input, never two outputs on one file, an existing file only with
-``--force``, a writable folder). During the run: a private, locked work folder for spill files
+inputs and the others by :func:`~fgcloud.io.writer.check_outputs`, the check every path a command
+writes goes through (never an input, never a symbolic link, never two outputs on one file, an
+existing file only with ``--force``, a writable folder, the suffix of its kind). During the run: a private, locked work folder for spill files
 (stale ones of killed runs are taken back first), and an :class:`~fgcloud.io.writer.OutputSet`
 collecting the outputs on temporary files. At the end: the report is written into the same
 output set and everything is committed together; on any failure or signal nothing is committed,
@@ -15,8 +16,9 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from fgcloud.errors import OptionError
 from fgcloud.io.reader import PointCloud
-from fgcloud.io.writer import OutputSet, check_distinct, check_target
+from fgcloud.io.writer import OutputSet, Target, check_outputs
 from fgcloud.runner.report import strict_json
 from fgcloud.runner.workdir import WorkFolder
 
@@ -48,18 +50,13 @@ class Run:
 
     def check(self) -> None:
         """Refuse outputs that would destroy an input, clash with each other, or exist."""
-        for t in self.targets:
-            check_target(t, self.clouds, self.force)
+        targets = [Target(t) for t in self.targets]
         if self.report_path is not None:
             if self.report_path == "-":
-                from fgcloud.errors import OptionError
-
                 raise OptionError("--report -: the report is a file; stdout carries the points")
-            check_target(self.report_path, self.clouds, self.force, what="--report")
-        check_distinct(self.targets + [self.report_path])
+            targets.append(Target(self.report_path, "--report", "report"))
+        check_outputs(targets, self.clouds, self.force)
         if self.tmp_dir is not None and not Path(self.tmp_dir).is_dir():
-            from fgcloud.errors import OptionError
-
             raise OptionError(f"--tmp-dir {self.tmp_dir}: no such folder")
 
     def __enter__(self) -> Run:
