@@ -27,3 +27,9 @@ class OptionError(FgcloudError):
 
 class RegistryError(OptionError):
     """A name was looked up in a registry (samplers, models) and is not there."""
+
+
+class ImplausibleLabels(FgcloudError):
+    """``segment --strict``: the predicted classes disagree with the cloud's own evidence (the collapse guard)."""
+
+    exit_code = 3

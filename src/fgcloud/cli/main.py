@@ -835,6 +835,9 @@ def segment(
     polygon: PolygonOpt = None,
     preview: Annotated[Optional[str], typer.Option("--preview", metavar="PNG", help="Also write a top-down PNG of "
                                                    "the labels (fgcloud preview --by class of the output).")] = None,
+    strict: Annotated[bool, typer.Option("--strict", help="Implausible labels (one class nearly everywhere, or labels "
+                                         "against the DTM: see docs/model.md) are an error, exit 3, nothing written; "
+                                         "without it, a warning.")] = False,
     quiet: Quiet = False,
 ) -> None:
     """Semantic segmentation with FG-Net, streamed in tiles; labels written back, every attribute kept.

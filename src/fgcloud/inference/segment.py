@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgcloud.choices import WriteMode, values
-from fgcloud.errors import OptionError, OutputError
+from fgcloud.errors import ImplausibleLabels, OptionError, OutputError
 from fgcloud.inference.backends import BACKENDS
 from fgcloud.inference.predict import (
     COMPILE_AUTO_POINTS,
@@ -83,6 +83,8 @@ class SegmentRun:
     seed: int = 0
     #: prefix of the added dimension names (pred_class, confidence, prob_<class>)
     dim_prefix: str = ""
+    #: implausible labels (``inference.plausibility``) are an error (exit 3, nothing written), not a warning
+    strict: bool = False
 
     def __post_init__(self) -> None:
         if self.write not in values(WriteMode):
@@ -115,6 +117,7 @@ class SegmentReport:
     added_dims: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     domain: dict = field(default_factory=dict)  # what the input looks like to the model (domain_check)
+    plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
 
     def stage_dict(self) -> dict:
         n = max(self.points, 1)
@@ -122,7 +125,8 @@ class SegmentReport:
                 "threads": self.threads,
                 "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
-                "added_dims": self.added_dims, "domain": self.domain, "timings_s": self.timings,
+                "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
+                "timings_s": self.timings,
                 "seconds_per_1e5": {k: v / n * 1e5 for k, v in self.timings.items()}}
 
     def to_dict(self) -> dict:
@@ -133,7 +137,7 @@ class SegmentReport:
                 "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "warnings": self.warnings, "domain": self.domain,
-                "timings_s": self.timings,
+                "plausibility": self.plausibility, "timings_s": self.timings,
                 "seconds_per_1e5": {k: v / n * 1e5 for k, v in self.timings.items()},
                 "inputs": self.inputs, "outputs": self.outputs}
 
@@ -273,10 +277,39 @@ class SegmentStage(Stage):
             _split_vegetation(tiled, self.pred, self.code, cmap.names.index("vegetation"), cmap.names.index("ground"),
                               predictor.dtm)
             self.timings["vegetation_split"] = time.perf_counter() - t
+        t = time.perf_counter()
+        self._guard(tiled, ctx.progress)
+        self.timings["plausibility"] = time.perf_counter() - t
         self.counts = np.zeros(256, dtype=np.int64)
         self.keep = np.zeros(256, dtype=bool)
         self.keep[list(run.keep_classes)] = True
         ctx.timings.update({f"segment_{k}" if k in ("ground", "compile") else k: v for k, v in self.timings.items()})
+
+    def _guard(self, tiled: TiledCloud, progress: Progress | None) -> None:
+        """The collapse guard (``inference.plausibility``): the labels against the cloud's DTM and returns."""
+        from fgcloud.ground.run import last_return
+        from fgcloud.inference.plausibility import Tally, judge
+        from fgcloud.tiling.engine import gather, release_pages
+
+        dtm = self.predictor.dtm
+        if dtm is None:  # a model without a DTM input: the guard computes one
+            from fgcloud.ground.dtm import GroundConfig
+            from fgcloud.ground.run import cloud_dtm
+
+            dtm = cloud_dtm(tiled, GroundConfig(**self.predictor.ground))
+        tally = Tally(self.predictor.class_map.names)
+        for tile in tiled.tiles:
+            release_pages(self.pred)
+            core, _ = tile.load()
+            tally.add(gather(self.pred, core["index"]), dtm.height(core["x"], core["y"], core["z"]), last_return(core))
+        verdict = judge(tally)
+        self.rep.plausibility = verdict
+        if verdict["warning"] is None:
+            return
+        names = ", ".join(c.name for c in tiled.clouds)
+        if self.run_opts.strict:
+            raise ImplausibleLabels(f"{names}: {verdict['warning']}; nothing written (--strict)")
+        tiled.clouds[0].warnings.append(f"{names}: {verdict['warning']}")
 
     def apply(self, start: int, records, header):
         run, p = self.run_opts, self.run_opts.dim_prefix
