@@ -3,12 +3,15 @@
 Inside fgcloud every point is a LAS point record, so a PLY file is turned into one on reading:
 x/y/z become the scaled integer coordinates (1 mm, or the scale fgcloud wrote into the file's
 comments), the usual properties map onto LAS dimensions (intensity, red/green/blue, a label such
-as ``class``/``label``/``scalar_Classification`` onto classification) and every other property
-becomes an extra dimension, so nothing is dropped. Writing does the reverse: binary little-endian
-with one property per LAS dimension, plus comments that let a later read restore the exact LAS
-scale, offset and point format, and the input's CRS (``comment fgcloud crs_wkt WKT``, one line, when the
-LAS header has one that pyproj reads): PLY has no CRS of its own, so this is fgcloud's convention, and a
-PLY read back becomes a LAS with that CRS's WKT VLR.
+as ``class``/``label``/``scalar_Classification`` onto classification) where every value fits, and
+every other property becomes an extra dimension with its values unchanged (``ply_NAME`` where its
+name is a LAS field's), so nothing is dropped or altered. Writing does the reverse: binary
+little-endian with one property per LAS dimension, plus comments that let a later read restore the
+exact LAS scale, offset and point format, the stored values of scaled extra dimensions (written as
+their true values, ``comment fgcloud scaled NAME TYPE SCALE OFFSET``), and the input's CRS
+(``comment fgcloud crs_wkt WKT``, one line, when the LAS header has one that pyproj reads): PLY has
+no CRS of its own, so this is fgcloud's convention, and a PLY read back becomes a LAS with that
+CRS's WKT VLR. The comments are claims: each is checked against the data before it is used.
 
 Headers are parsed leniently: trailing spaces on header lines (PDAL's ``simple_text.ply``) are
 stripped before plyfile sees them. PLY files are read whole (binary ones through a memory map).
@@ -17,19 +20,24 @@ stripped before plyfile sees them. PLY files are read whole (binary ones through
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
 import laspy
 import numpy as np
+from laspy.point.dims import OLD_LASPY_NAMES  # names laspy maps onto its own fields: not free for extra dims
 
-from fgcloud.errors import InputError
+from fgcloud.errors import InputError, OutputError
 
 _LABEL_NAMES = ("classification", "class", "label", "scalar_classification", "scalar_label")
 _INTENSITY_NAMES = ("intensity", "scalar_intensity")
 _COMMENT = "fgcloud"
 _COUNT_WIDTH = 20  # fixed-width vertex count, patched when the writer closes
 MAX_EXTRA_DIMS = 341  # 192-byte structs in one VLR of at most 65,535 bytes
+_SCALED_TYPES = ("u1", "i1", "u2", "i2", "u4", "i4", "f4", "f8")  # LAS extra types a PLY double can carry exactly
+_WITH_RGB = {0: 2, 1: 3, 4: 5, 6: 7, 9: 10}  # the point format that adds colour, and nothing else but NIR to 9
+_WITHOUT_RGB = {2: 0, 3: 1, 5: 4, 7: 6, 8: 6, 10: 9}
 
 
 def _read_header_bytes(f: BinaryIO, name: str) -> bytes:
@@ -129,17 +137,66 @@ def _comment_crs(comments: list[str]):
     return None
 
 
-def _comment_values(comments: list[str], key: str, count: int = 3) -> list[float] | None:
-    """The ``count`` finite numbers of fgcloud's ``comment fgcloud KEY ...`` line, if well formed."""
-    for c in comments:
-        parts = c.split()
-        if len(parts) >= 2 and parts[0] == _COMMENT and parts[1] == key:
-            try:
-                values = [float(v) for v in parts[2:]]
-            except ValueError:
-                return None
-            return values if len(values) == count and all(np.isfinite(values)) else None
-    return None
+@dataclass(frozen=True)
+class _Scaled:
+    """``comment fgcloud scaled NAME TYPE SCALE OFFSET``: property NAME holds the true values
+    ``stored * SCALE + OFFSET`` (float64, so that other tools read them too) of a LAS extra dimension
+    stored as TYPE."""
+
+    dtype: np.dtype
+    scale: float
+    offset: float
+
+
+@dataclass(frozen=True)
+class _Claims:
+    """What fgcloud's comment lines claim about a PLY file; each claim is checked against the data."""
+
+    point_format: int | None = None
+    scale: tuple[float, ...] | None = None
+    offset: tuple[float, ...] | None = None
+    scaled: dict[str, _Scaled] = field(default_factory=dict)
+
+
+def _numbers(line: str, values: list[str], count: int, name: str, positive: bool = False) -> tuple[float, ...]:
+    try:
+        numbers = tuple(float(v) for v in values)
+    except ValueError:
+        numbers = ()
+    if len(numbers) != count or not np.isfinite(numbers).all() or (positive and min(numbers) <= 0):
+        need = f"{count} finite{' positive' if positive else ''} number{'s' if count > 1 else ''}"
+        raise InputError(f"{name}: comment {line!r} should give {need}; fix or remove it")
+    return numbers
+
+
+def _claims(comments: list[str], name: str) -> _Claims:
+    """fgcloud's comment lines, parsed; a malformed or repeated one is an error (it was written by
+    fgcloud or imitates it, so guessing what it meant could only give a wrong answer)."""
+    found: dict[str, tuple[float, ...]] = {}
+    scaled: dict[str, _Scaled] = {}
+    for line in comments:
+        parts = line.split()
+        if len(parts) < 2 or parts[0] != _COMMENT:
+            continue
+        key, values = parts[1], parts[2:]
+        if key in found or (key == "scaled" and values and values[0] in scaled):
+            raise InputError(f"{name}: comment {line!r} repeats an earlier one; remove one of them")
+        if key == "point_format":
+            found[key] = _numbers(line, values, 1, name)
+            if found[key][0] not in range(11):
+                raise InputError(f"{name}: comment {line!r} names no LAS point format (0 to 10); fix or remove it")
+        elif key in ("las_scale", "las_offset"):
+            found[key] = _numbers(line, values, 3, name, positive=key == "las_scale")
+        elif key == "scaled":
+            if len(values) != 4 or values[1] not in _SCALED_TYPES:
+                raise InputError(f"{name}: comment {line!r} should read 'fgcloud scaled NAME TYPE SCALE OFFSET' "
+                                 f"with TYPE one of {', '.join(_SCALED_TYPES)}; fix or remove it")
+            scale, offset = _numbers(line, values[2:], 2, name)
+            if scale == 0:
+                raise InputError(f"{name}: comment {line!r} gives a scale of 0; fix or remove it")
+            scaled[values[0]] = _Scaled(np.dtype(values[1]), scale, offset)
+    fmt = found.get("point_format")
+    return _Claims(int(fmt[0]) if fmt else None, found.get("las_scale"), found.get("las_offset"), scaled)
 
 
 def _to_u16(values: np.ndarray) -> np.ndarray | None:
@@ -163,32 +220,180 @@ def _to_u16(values: np.ndarray) -> np.ndarray | None:
 
 def _to_class(values: np.ndarray) -> np.ndarray | None:
     """A label property as LAS classification codes, or None unless every value is an integer in 0..255."""
-    if len(values) == 0:
-        return values.astype(np.uint8)
-    if values.dtype.kind == "f":
-        if not np.isfinite(values).all() or (values != np.round(values)).any():
-            return None
-    elif values.dtype.kind not in "iu":
-        return None
-    if values.min() < 0 or values.max() > 255:
+    if not _fit_mask(values, 0, 255).all():
         return None
     return values.astype(np.uint8)
 
 
-def _fits(values: np.ndarray, info) -> bool:
-    """Whether a PLY property's values fit a LAS standard dimension exactly (bit fields included)."""
-    if values.dtype.kind not in "iuf" or (values.dtype.kind == "f" and info.kind.name != "FloatingPoint"
-                                          and len(values) and (~np.isfinite(values) | (values != np.round(values))).any()):
-        return False
-    if len(values) == 0:
-        return True
-    if info.dtype is not None and info.kind.name == "FloatingPoint":
-        return bool((values.astype(info.dtype) == values).all())
+def _fit_mask(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(N,) bool: which values are integers in lo..hi (NaN and infinities are not)."""
+    if values.dtype.kind not in "iuf":
+        return np.zeros(len(values), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        ok = (values >= lo) & (values <= hi)
+        if values.dtype.kind == "f":
+            ok &= np.isfinite(values) & (values == np.round(values))
+    return ok
+
+
+def _field_mask(values: np.ndarray, info) -> np.ndarray:
+    """(N,) bool: which values a LAS standard dimension holds exactly (bit fields included)."""
+    if info.kind.name == "FloatingPoint":
+        if values.dtype.kind not in "iuf":
+            return np.zeros(len(values), dtype=bool)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return values.astype(info.dtype) == values  # NaN is never equal: it stays an extra dimension
     if info.dtype is not None and info.dtype.kind in "iu":
         limits = np.iinfo(info.dtype)
-    else:  # a bit field of num_bits
-        limits = np.iinfo(np.uint8) if info.num_bits >= 8 else type("L", (), {"min": 0, "max": 2**info.num_bits - 1})
-    return bool(values.min() >= limits.min and values.max() <= limits.max)
+        return _fit_mask(values, limits.min, limits.max)
+    return _fit_mask(values, 0, 255 if info.num_bits >= 8 else 2**info.num_bits - 1)  # a bit field
+
+
+def _point_format(claimed: int | None, colour: bool, name: str, notes: list[str]) -> int:
+    """The point format: the one fgcloud's comment names, with colour exactly when the file has LAS colour."""
+    if claimed is None:
+        return 7 if colour else 6
+    if ("red" in laspy.PointFormat(claimed).dimension_names) == colour:
+        return claimed
+    fmt = _WITH_RGB[claimed] if colour else _WITHOUT_RGB[claimed]
+    has = "has red/green/blue" if colour else "has no LAS colour"
+    notes.append(f"{name}: its comment names point format {claimed}, but the file {has}: read as point format {fmt}")
+    return fmt
+
+
+@dataclass
+class _Mapping:
+    """Where a PLY file's vertex properties go in a LAS point record."""
+
+    fmt: laspy.PointFormat
+    standard: dict[str, np.ndarray]  # LAS dimension -> its values
+    extra: list[tuple[laspy.ExtraBytesParams, np.ndarray]]  # an extra dimension, its stored values
+    notes: list[str]
+
+
+def _map_properties(vertex: np.ndarray, props: dict[str, str], claims: _Claims, name: str) -> _Mapping:
+    """Each property onto a LAS field whose values it keeps exactly, else an extra dimension."""
+    notes: list[str] = []
+    standard: dict[str, np.ndarray] = {}
+    used = {props[a] for a in "xyz"}
+    rgb = [props.get(c) for c in ("red", "green", "blue")]
+    if all(rgb):
+        colours = [_to_u16(np.asarray(vertex[c])) for c in rgb]
+        if all(c is not None for c in colours):
+            standard.update(zip(("red", "green", "blue"), colours, strict=True))
+            used.update(rgb)
+        else:
+            notes.append(f"{name}: red/green/blue are not 8-bit, 16-bit or [0, 1] values; kept as "
+                         "extra dimensions, not as LAS colour")
+    fmt = laspy.PointFormat(_point_format(claims.point_format, "red" in standard, name, notes))
+    misfits: dict[str, str] = {}  # PLY property -> the LAS dimension it does not fit
+    for names, dim, convert in ((_INTENSITY_NAMES, "intensity", _to_u16), (_LABEL_NAMES, "classification", _to_class)):
+        prop = next((props[n] for n in names if n in props), None)
+        if prop is not None:
+            values = convert(np.asarray(vertex[prop]))
+            if values is not None and _field_mask(values, fmt.dimension_by_name(dim)).all():
+                standard[dim] = values
+                used.add(prop)
+            else:
+                misfits[prop] = dim
+    own = {d.lower() for d in fmt.dimension_names}
+    for prop in vertex.dtype.names:
+        dim = prop.lower()
+        if prop in used or prop in misfits or dim not in own or dim in standard:
+            continue
+        values = np.asarray(vertex[prop])
+        if _field_mask(values, fmt.dimension_by_name(dim)).all():
+            standard[dim] = values
+            used.add(prop)
+        else:
+            misfits[prop] = dim
+    extra = _extra_dimensions(vertex, [p for p in vertex.dtype.names if p not in used], fmt, misfits, claims,
+                              name, notes)
+    return _Mapping(fmt, standard, extra, notes)
+
+
+def _extra_dimensions(vertex: np.ndarray, names: list[str], fmt: laspy.PointFormat, misfits: dict[str, str],
+                      claims: _Claims, name: str, notes: list[str]) -> list[tuple[laspy.ExtraBytesParams, np.ndarray]]:
+    """The extra dimensions of the properties ``names``, each with its own values unchanged.
+
+    A property named like one of the point format's own fields (its values did not fit it) gets a
+    ``ply_`` prefix, as many times as it takes to clash with no other property either.
+    """
+    own = {n.lower() for n in fmt.dimension_names} | {n.lower() for n in fmt.dtype().names} | set(OLD_LASPY_NAMES)
+    taken = own | {p.lower() for p in vertex.dtype.names}
+    extra: list[tuple[laspy.ExtraBytesParams, np.ndarray]] = []
+    for prop in names:
+        values = np.asarray(vertex[prop])
+        values = values.astype(values.dtype.newbyteorder("<"))
+        las_name = prop
+        while las_name.lower() in own or (las_name != prop and las_name.lower() in taken):
+            las_name = "ply_" + las_name
+        taken.add(las_name.lower())
+        if prop in misfits:
+            dim = misfits[prop]
+            info = fmt.dimension_by_name(dim)
+            mask = _fit_mask(values, 0, 65535) if dim == "intensity" else _field_mask(values, info)
+            first = values[int(np.argmin(mask))].item()
+            notes.append(f"{name}: property {prop!r} does not fit LAS {dim} (a value {first!r}); kept as extra "
+                         f"dimension {las_name!r} ({values.dtype.name}), LAS {dim} left 0")
+        elif las_name != prop:
+            notes.append(f"{name}: property {prop!r} is named like a LAS field; kept as extra dimension {las_name!r}")
+        claim = claims.scaled.get(prop)
+        stored = _stored(values, claim) if claim is not None else None
+        if claim is not None and stored is None:
+            notes.append(f"{name}: property {prop!r} is not on the grid of its comment 'fgcloud scaled' "
+                         f"({claim.dtype.name} x {claim.scale!r} + {claim.offset!r}); kept as {values.dtype.name} values")
+        if stored is None:
+            extra.append((laspy.ExtraBytesParams(name=las_name, type=values.dtype.str), values))
+        else:
+            extra.append((laspy.ExtraBytesParams(name=las_name, type=claim.dtype.str, scales=np.array([claim.scale]),
+                                                 offsets=np.array([claim.offset])), stored))
+    for prop in sorted(set(claims.scaled) - set(names)):
+        notes.append(f"{name}: comment 'fgcloud scaled {prop} ...' names no extra property; ignored")
+    return extra
+
+
+def _stored(values: np.ndarray, claim: _Scaled) -> np.ndarray | None:
+    """(N,) claim.dtype: the stored values of a scaled extra dimension whose true values are ``values``,
+    or None unless each one lies on the claim's grid, in its type's range, so that the LAS dimension
+    reads back exactly ``values``."""
+    if values.dtype != np.float64 or not np.isfinite(values).all():
+        return None
+    stored = (values - claim.offset) / claim.scale
+    if claim.dtype.kind in "iu":
+        limits = np.iinfo(claim.dtype)
+        stored = np.round(stored)
+        if len(stored) and (stored.min() < limits.min or stored.max() > limits.max):
+            return None
+    with np.errstate(over="ignore", invalid="ignore"):
+        stored = stored.astype(claim.dtype)
+    return stored if np.array_equal(stored.astype(np.float64) * claim.scale + claim.offset, values) else None
+
+
+def _grid(xyz: np.ndarray, claims: _Claims, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The LAS scale (3,), offset (3,) and stored integers (N, 3) int32 of the coordinates ``xyz`` (N, 3).
+
+    1 mm and the floor of the minimum, or the scale and offset fgcloud's comments claim: those are
+    used only if every coordinate lies on their grid (as in every PLY fgcloud writes), since a scale
+    of 1000 in a comment would otherwise turn every coordinate into 0 without a word.
+    """
+    scale = np.array(claims.scale or (0.001,) * 3)
+    if claims.offset is not None:
+        offset = np.array(claims.offset)
+    else:
+        offset = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    stored = np.round((xyz - offset) / scale)  # [N, 3]
+    if len(xyz) and (stored.min() < -2**31 or stored.max() > 2**31 - 1):
+        raise InputError(f"{name}: coordinates span too far for LAS integers at scale {scale.tolist()}")
+    if claims.scale is not None or claims.offset is not None:
+        back = stored * scale + offset
+        off = np.abs(back - xyz) > 4 * np.spacing(np.abs(xyz) + np.abs(offset))  # float round-off only
+        if off.any():
+            i, axis = np.argwhere(off)[0]
+            raise InputError(f"{name}: its comments fgcloud las_scale {scale.tolist()} / las_offset "
+                             f"{offset.tolist()} do not fit the coordinates: {'xyz'[axis]} = {float(xyz[i, axis])!r} "
+                             f"(vertex {i}) would become {float(back[i, axis])!r}; fix or remove those comments")
+    return scale, offset, stored.astype(np.int32)
 
 
 def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, laspy.ScaleAwarePointRecord, list[str]]:
@@ -210,14 +415,13 @@ def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, lasp
     notes = [f"{name}: {count:,} {label} elements ignored (fgcloud reads the vertices only)"
              for label, count in elements if label != "vertex" and count]
     vertex = ply["vertex"].data
-    names = list(vertex.dtype.names)
     seen: dict[str, str] = {}
-    for n in names:
+    for n in vertex.dtype.names:
         if n.lower() in seen:  # LAS dimension names are matched without case (PDAL, laspy users)
             raise InputError(f"{name}: PLY properties {seen[n.lower()]!r} and {n!r} differ only in case; as LAS "
                              "dimensions they would be one: rename one of them")
         seen[n.lower()] = n
-    props = {n.lower(): n for n in names}
+    props = seen
     for axis in "xyz":
         if axis not in props:
             raise InputError(f"{name}: PLY vertex element has no '{axis}' property")
@@ -229,112 +433,91 @@ def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, lasp
         bad = int((~np.isfinite(xyz)).any(axis=1).sum())
         raise InputError(f"{name}: {bad} points have NaN or infinite coordinates")
 
-    used = {props[a] for a in "xyz"}
-    mapped: dict[str, np.ndarray] = {}  # LAS dimension -> values
-    rgb = [props.get(c) for c in ("red", "green", "blue")]
-    if all(rgb):
-        colours = [_to_u16(np.asarray(vertex[c])) for c in rgb]
-        if all(c is not None for c in colours):
-            mapped.update(zip(("red", "green", "blue"), colours, strict=True))
-            used.update(rgb)
-        else:
-            notes.append(f"{name}: red/green/blue are not 8-bit, 16-bit or [0, 1] values; kept as "
-                         "extra dimensions, not as LAS colour")
-    for label, targets in ((_INTENSITY_NAMES, "intensity"), (_LABEL_NAMES, "classification")):
-        for low in label:
-            if low in props and props[low] not in used:
-                values = np.asarray(vertex[props[low]])
-                converted = _to_u16(values) if targets == "intensity" else _to_class(values)
-                if converted is None:
-                    notes.append(f"{name}: property {props[low]!r} does not fit LAS {targets}; kept as an "
-                                 "extra dimension")
-                else:
-                    mapped[targets] = converted
-                    used.add(props[low])
-                break
-
-    stored_fmt = _comment_values(ply.comments, "point_format", 1)
-    fmt_id = int(stored_fmt[0]) if stored_fmt and 0 <= stored_fmt[0] <= 10 and stored_fmt[0] == int(stored_fmt[0]) else (7 if "red" in mapped else 6)
-    header = laspy.LasHeader(point_format=fmt_id, version="1.4")
-    standard = set(header.point_format.dimension_names) - {"X", "Y", "Z"}
-    extra: list[tuple[str, np.ndarray]] = []
-    for prop in vertex.dtype.names:
-        if prop in used:
-            continue
-        values = np.asarray(vertex[prop])
-        if prop.lower() in standard and prop.lower() not in ("red", "green", "blue"):
-            mapped.setdefault(prop.lower(), values)
-            continue
-        extra.append((prop, values))
-    for dim, values in list(mapped.items()):
-        if dim in ("red", "green", "blue", "intensity"):
-            continue
-        if not _fits(values, header.point_format.dimension_by_name(dim)):
-            del mapped[dim]
-            source = next(p for p in vertex.dtype.names if p in used and p.lower() in (dim,) + _LABEL_NAMES) \
-                if dim == "classification" else props[dim]
-            used.discard(source)
-            extra.append((source, np.asarray(vertex[source])))
-    if len(extra) > MAX_EXTRA_DIMS:
-        raise InputError(f"{name}: {len(extra):,} PLY properties beyond LAS's own fields; an Extra Bytes VLR "
+    claims = _claims(ply.comments, name)
+    mapping = _map_properties(vertex, props, claims, name)
+    notes += mapping.notes
+    header = laspy.LasHeader(point_format=mapping.fmt.id, version="1.4")
+    if len(mapping.extra) > MAX_EXTRA_DIMS:
+        raise InputError(f"{name}: {len(mapping.extra):,} PLY properties beyond LAS's own fields; an Extra Bytes VLR "
                          f"describes at most {MAX_EXTRA_DIMS}")
-    if extra:
+    if mapping.extra:
         try:
-            header.add_extra_dims([laspy.ExtraBytesParams(name=n, type=v.dtype.str) for n, v in extra])
-        except Exception as exc:  # laspy: a name clash or a type LAS cannot describe
+            header.add_extra_dims([params for params, _ in mapping.extra])
+        except Exception as exc:  # laspy: a name too long, or a type LAS cannot describe
             raise InputError(f"{name}: PLY properties cannot become LAS extra dimensions ({exc})") from None
-
-    scale = _comment_values(ply.comments, "las_scale") or [0.001] * 3
-    offset = _comment_values(ply.comments, "las_offset")
-    if offset is None:
-        offset = list(np.floor(xyz.min(axis=0))) if len(xyz) else [0.0] * 3
-    if any(s <= 0 for s in scale):
-        scale = [0.001] * 3
-    header.scales = np.array(scale)
-    header.offsets = np.array(offset)
+    header.scales, header.offsets, stored = _grid(xyz, claims, name)
     crs = _comment_crs(ply.comments)
     if crs is not None:
         header.add_crs(crs)
-    span = np.abs(xyz - np.array(offset)).max(axis=0) / np.array(scale) if len(xyz) else np.zeros(3)
-    if (span > 2**31 - 1).any():
-        raise InputError(f"{name}: coordinates span too far for LAS integers at scale {scale}")
 
     points = laspy.ScaleAwarePointRecord.zeros(len(vertex), header=header)
-    points.x, points.y, points.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    points.X, points.Y, points.Z = stored[:, 0], stored[:, 1], stored[:, 2]
     if len(xyz):  # the synthetic header's bounds are the points' (tiles are planned on them)
         header.mins = np.asarray([points.x.min(), points.y.min(), points.z.min()])
         header.maxs = np.asarray([points.x.max(), points.y.max(), points.z.max()])
-    for dim, values in mapped.items():
+    for dim, values in mapping.standard.items():
         points[dim] = values
-    for prop, values in extra:
-        points[prop] = values
+    for params, values in mapping.extra:
+        points.array[params.name] = values  # the stored values: a scaled dimension's are its integers
     return header, points, notes
+
+
+@dataclass(frozen=True)
+class _Field:
+    """One PLY property of the writer: a LAS dimension (``element`` of an array one), its type in the
+    file, and the scale and offset of a scaled extra dimension (written as its true values)."""
+
+    ply: str
+    dim: str
+    element: int | None
+    dtype: np.dtype
+    stored: np.dtype  # the LAS type; ``dtype`` is float64 where the dimension is scaled
+    scale: float | None = None
+    offset: float = 0.0
+
+
+def _fields(header: laspy.LasHeader) -> list[_Field]:
+    fields: list[_Field] = []
+    for dim in header.point_format.dimensions:
+        if dim.name in ("X", "Y", "Z"):
+            continue
+        base = np.dtype(np.dtype(dim.dtype).base if dim.dtype is not None else np.uint8)
+        if base.str[1:] in ("i8", "u8"):
+            raise OutputError(f"dimension {dim.name!r}: 64-bit integers cannot be stored in PLY (its integer types "
+                              "hold 32 bits at most); write LAS or LAZ instead")
+        if not dim.name.isascii() or not dim.name.isprintable() or any(c.isspace() for c in dim.name):
+            raise OutputError(f"dimension {dim.name!r}: a PLY property name cannot hold spaces or non-ASCII "
+                              "characters; write LAS or LAZ instead")
+        scaled = not dim.is_standard and dim.is_scaled
+        for k in range(dim.num_elements):
+            ply = f"{dim.name}_{k}" if dim.num_elements > 1 else dim.name
+            element = k if dim.num_elements > 1 else None
+            if scaled:
+                scale = float(dim.scales[k]) if dim.scales is not None else 1.0
+                offset = float(dim.offsets[k]) if dim.offsets is not None else 0.0
+                fields.append(_Field(ply, dim.name, element, np.dtype("<f8"), base, scale, offset))
+            else:
+                fields.append(_Field(ply, dim.name, element, base.newbyteorder("<"), base))
+    return fields
 
 
 class PlyWriter:
     """Streams LAS point records into a binary little-endian PLY file.
 
     The vertex count is written as a fixed-width field and patched on ``close``, so the writer
-    needs a seekable destination (fgcloud always writes to a temporary file first).
+    needs a seekable destination (fgcloud always writes to a temporary file first). A scaled extra
+    dimension is written as its true values, ``stored * scale + offset`` in float64 (what other
+    tools should read), with a ``comment fgcloud scaled NAME TYPE SCALE OFFSET`` line from which
+    ``read_ply`` restores the stored values. Errors are ``OutputError``s the caller prefixes with
+    the output's name.
     """
 
     def __init__(self, dest: BinaryIO, header: laspy.LasHeader) -> None:
         self._dest = dest
         self._header = header
         self._count = 0
-        self._fields: list[tuple[str, str, np.dtype]] = []  # (ply name, laspy dim, dtype)
-        for dim in header.point_format.dimensions:
-            if dim.name in ("X", "Y", "Z"):
-                continue
-            dtype = np.dtype(dim.dtype) if dim.dtype is not None else np.dtype(np.uint8)
-            if dim.num_elements > 1:
-                for k in range(dim.num_elements):
-                    self._fields.append((f"{dim.name}_{k}", dim.name, np.dtype(dtype.base)))
-            else:
-                self._fields.append((dim.name, dim.name, np.dtype(dtype.base if dtype.subdtype else dtype)))
-        self._dtype = np.dtype(
-            [("x", "<f8"), ("y", "<f8"), ("z", "<f8")] + [(p, t.newbyteorder("<")) for p, _, t in self._fields]
-        )
+        self._fields = _fields(header)
+        self._dtype = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")] + [(f.ply, f.dtype) for f in self._fields])
         self._write_header()
 
     def _write_header(self) -> None:
@@ -346,6 +529,8 @@ class PlyWriter:
             f"comment {_COMMENT} las_scale {' '.join(repr(float(s)) for s in h.scales)}",
             f"comment {_COMMENT} las_offset {' '.join(repr(float(o)) for o in h.offsets)}",
         ]
+        lines += [f"comment {_COMMENT} scaled {f.ply} {f.stored.str[1:]} {f.scale!r} {f.offset!r}"
+                  for f in self._fields if f.scale is not None]
         wkt = _crs_wkt(h)
         if wkt:
             lines.append(f"comment {_COMMENT} crs_wkt {wkt}")
@@ -353,10 +538,8 @@ class PlyWriter:
         self._count_pos = len(head.encode()) + len("element vertex ")
         head += f"element vertex {0:0{_COUNT_WIDTH}d}\n"
         ply_types = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
-                     "f4": "float", "f8": "double", "i8": "int", "u8": "uint"}
-        for name, dt in [("x", "f8"), ("y", "f8"), ("z", "f8")] + [(p, t.str[1:]) for p, _, t in self._fields]:
-            if dt in ("i8", "u8"):
-                raise InputError(f"dimension {name!r}: 64-bit integers cannot be stored in PLY")
+                     "f4": "float", "f8": "double"}
+        for name, dt in [("x", "f8"), ("y", "f8"), ("z", "f8")] + [(f.ply, f.dtype.str[1:]) for f in self._fields]:
             head += f"property {ply_types[dt]} {name}\n"
         head += "end_header\n"
         self._dest.write(head.encode())
@@ -364,11 +547,12 @@ class PlyWriter:
     def write_points(self, points: laspy.ScaleAwarePointRecord) -> None:
         out = np.empty(len(points), dtype=self._dtype)
         out["x"], out["y"], out["z"] = points.x, points.y, points.z
-        for ply_name, dim, _ in self._fields:
-            values = np.asarray(points[dim])
-            if values.ndim == 2:
-                values = values[:, int(ply_name.rsplit("_", 1)[1])]
-            out[ply_name] = values
+        for f in self._fields:
+            # a scaled dimension from its stored values, computed as laspy (and read_ply's check) does
+            values = points.array[f.dim] if f.scale is not None else np.asarray(points[f.dim])
+            if f.element is not None:
+                values = values[:, f.element]
+            out[f.ply] = values.astype(np.float64) * f.scale + f.offset if f.scale is not None else values
         self._dest.write(out.tobytes())
         self._count += len(points)
 
