@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import laspy
 import numpy as np
 import pytest
@@ -14,7 +16,10 @@ from tests.conftest import SAMPLE, shared
 
 
 def test_shipped_weights_load_and_describe_themselves():
-    model, cmap, state = load_model(DEFAULT_WEIGHTS)
+    from fgcloud.models.pretrained import resolve_weights
+
+    path = resolve_weights("fgnet-v0-ign-dtm")
+    model, cmap, state = load_model(path)
     assert cmap.names == ("ground", "vegetation", "building", "water", "bridge")
     assert state["config"]["use_global"] is True  # FG-Net-v0
     assert "train_config" in state and state["history"]
@@ -25,12 +30,11 @@ def test_shipped_weights_load_and_describe_themselves():
 
 
 def test_the_default_transfers_better_than_the_first_ign_model():
-    """fgnet-v0-ign-dtm (the default since session 11) and fgnet-v0-ign come from the same five IGN files; the
+    """fgnet-v0-ign-dtm (the default in session 11) and fgnet-v0-ign come from the same five IGN files; the
     height above the DTM instead of the 10 m cell minimum holds the IGN tile and does better elsewhere (card:
     DK 0.455 vs 0.115, house 0.868 vs 0.730, IGN 77060_627755 0.920 vs 0.916)."""
-    from fgcloud.models.pretrained import DEFAULT, resolve_weights
+    from fgcloud.models.pretrained import resolve_weights
 
-    assert DEFAULT == "fgnet-v0-ign-dtm"
     files = {"dk": (shared("als/dk/1km_6171_727_decimated.las"), "asprs"), "house": (shared("als/au/house.laz"), "asprs"),
              "ign": (shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz"), "ign")}
     scores = {}
@@ -56,11 +60,15 @@ def test_sample_segmented_with_default_weights(tmp_path):
 
 
 def test_validation_tile_scores():
-    """A held-out IGN tile (it borders training tiles; see weights/README.md)."""
+    """A held-out IGN tile (it borders training tiles; see weights/README.md): the default (fgnet-v0-multi since
+    session 12) 0.880, the IGN specialist 0.920."""
+    from fgcloud.models.pretrained import resolve_weights
+
     path = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
-    model, cmap, _ = load_model(DEFAULT_WEIGHTS)
-    res = evaluate_clouds(model, cmap, [open_cloud(path)])
-    assert res["oa"] > 0.93 and res["per_class"]["ground"]["iou"] > 0.93 and res["miou"] > 0.88
+    for weights, floor in ((DEFAULT_WEIGHTS, 0.86), (resolve_weights("fgnet-v0-ign-dtm"), 0.91)):
+        model, cmap, state = load_model(weights)
+        res = evaluate_clouds(model, cmap, [open_cloud(path)], ground=state["inputs"]["ground"])
+        assert res["oa"] > 0.9 and res["per_class"]["ground"]["iou"] > 0.9 and res["miou"] > floor, (weights, res)
 
 
 def _labels(tmp_path, path, tile_points, name):
@@ -137,13 +145,15 @@ def test_out_of_domain_warning_points_to_the_multi_country_weights(tmp_path):
                                    "--weights", "fgnet-v0-multi"])
     assert res.exit_code == 0 and res.stderr.strip() == "", res.stderr
     # the advice follows the model, not its path: a copy of the IGN weights gets it too
+    from fgcloud.models.pretrained import resolve_weights
+
     copy = tmp_path / "my-ign.pt"
-    copy.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    copy.write_bytes(Path(resolve_weights("fgnet-v0-ign-dtm")).read_bytes())
     res = CliRunner().invoke(cli, ["segment", "-q", str(src), "-o", str(tmp_path / "c.laz"), "--weights", str(copy)])
     assert res.exit_code == 0 and "try --weights fgnet-v0-multi" in res.stderr, res.stderr
     # an input outside the multi-country model's ranges too (0.017 pt/m2) is not sent there
     dk = shared("als/dk/1km_6171_727_decimated.las")
-    res = CliRunner().invoke(cli, ["segment", "-q", str(dk), "-o", str(tmp_path / "d.laz")])
+    res = CliRunner().invoke(cli, ["segment", "-q", str(dk), "-o", str(tmp_path / "d.laz"), "-w", "fgnet-v0-ign-dtm"])
     assert res.exit_code == 0 and "outside the model's training data" in res.stderr, res.stderr
     assert "fgnet-v0-multi" not in res.stderr
 

@@ -960,7 +960,7 @@ def train(
     """Train FG-Net on labelled files; checkpoints (weights + config + class map) in out_dir.
 
     \b
-    fgcloud train --config configs/ign-aerial-v3-seed1.toml      # the default weights' recipe
+    fgcloud train --config configs/multi-country.toml            # the default weights' recipe (then -ft.toml)
     fgcloud train --config configs/multi-country.toml --resume   # continue from out_dir/last.pt, exactly
     fgcloud train --config my.toml --init fgnet-v0-ign --epochs 10 --out runs/finetune
     """

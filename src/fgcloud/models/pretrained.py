@@ -36,7 +36,7 @@ PRETRAINED = {
                                  "29 labelled ALS files from eight countries (France, the Netherlands, the US, "
                                  "Denmark, Canada, Australia, Poland, Afghanistan), 0.1-39 pt/m2"),
 }
-DEFAULT = "fgnet-v0-ign-dtm"
+DEFAULT = "fgnet-v0-multi"  # chosen by transfer (docs/model-selection.md, benchmarks/results/transfer.json)
 
 
 def resolve_weights(name_or_path: str | None, option: str = "--weights") -> str:
