@@ -582,6 +582,7 @@ class _RunOpts:
 def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
     """Split ``fgcloud run``'s arguments into the run's own and each stage's, parsed by the stage's
     command so that a stage takes exactly that command's options."""
+    from fgcloud.limits import check as check_ranges
     from fgcloud.runner.stages import STAGES
 
     cut = next((i for i, a in enumerate(args) if a in STAGES), len(args))
@@ -638,6 +639,7 @@ def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
         retries = int(flags.get("retries", 2))
     except ValueError:
         raise OptionError(f"--retries must be an integer (got {flags['retries']!r})") from None
+    check_ranges("run", {"tile_points": tile_points, "retries": retries})
     opts = _RunOpts(inputs, output, force=flags.get("force", False), tmp_dir=flags.get("tmp_dir"),
                     report=flags.get("report"), tile_points=tile_points, quiet=flags.get("quiet", False),
                     pipeline=flags.get("pipeline"), catalog=flags.get("catalog"), resume=flags.get("resume", False),
@@ -655,7 +657,7 @@ def _run_options(args: list[str]) -> tuple[_RunOpts, list[tuple[str, dict]]]:
 
 def _stage_params(name: str, args: list[str]) -> dict:
     """``args`` parsed by command ``name``'s own parser (inputs and -o are the run's)."""
-    from fgcloud.runner.stages import RUN_OPTIONS
+    from fgcloud.runner.stages import COMMAND_ONLY, RUN_OPTIONS
 
     command = typer.main.get_command(app).commands[name]
     for a in args:
@@ -668,6 +670,9 @@ def _stage_params(name: str, args: list[str]) -> dict:
     except Exception as exc:  # click's usage errors: one line
         message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
         raise OptionError(f"{name}: {message}") from None
+    for (stage, option), reason in COMMAND_ONLY.items():
+        if stage == name and ctx.params.get(option) not in (None, False):
+            raise OptionError(f"{name} --{option} {ctx.params[option]}: {reason}")
     return dict(ctx.params)
 
 
@@ -681,8 +686,13 @@ def _pipeline_file(path: str) -> list[tuple[str, dict]]:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise OptionError(f"--pipeline {path}: cannot read it ({exc})") from None
+    tables = doc.get("stage", [])
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise OptionError(f"--pipeline {path}: stage = {tables!r}: the stages are [[stage]] tables, one per stage, "
+                          f'each with its name and options (a line [[stage]], then name = "filter", then e.g. '
+                          f"radius = 1.5)")
     out = []
-    for k, table in enumerate(doc.get("stage", [])):
+    for k, table in enumerate(tables):
         name = table.get("name")
         if name not in STAGES:
             raise OptionError(f"--pipeline {path}: stage {k + 1} needs name = one of {', '.join(STAGES)}")

@@ -8,6 +8,7 @@ options (and defaults, and checks) of its command.
 from __future__ import annotations
 
 from fgcloud.errors import OptionError
+from fgcloud.limits import check as check_ranges
 
 
 def _v(value):
@@ -31,6 +32,7 @@ def filter_config(p: dict):
     """(FilterConfig or None, FilterRun, radius_auto, base config) from ``filter``'s options."""
     from fgcloud.filtering import Action, FilterConfig, FilterRun
 
+    check_ranges("filter", p)
     base = dict(min_neighbors=p["min_neighbors"], sigma=p["sigma"], k=p["k"], two_sided=not p["upper_only"],
                 statistic=_v(p["statistic"]))
     radius = str(p["radius"])
@@ -54,6 +56,7 @@ def filter_config(p: dict):
 def sample_config(p: dict):
     from fgcloud.sampling import SampleConfig
 
+    check_ranges("sample", p)
     return SampleConfig(method=_v(p["method"]), count=p["count"], ratio=p["ratio"], voxel_size=p["voxel_size"],
                         radius=p["radius"], k=p["k"], seed=p["seed"], voxel_mode=_v(p["voxel_mode"]),
                         density_dim=p["density_dim"])
@@ -63,6 +66,7 @@ def ground_config(p: dict):
     from fgcloud.ground import GroundConfig
     from fgcloud.ground.run import GroundRun
 
+    check_ranges("ground", p)
     cfg = GroundConfig(cell=p["cell"], slope=p["slope"], window=p["window"], threshold=p["threshold"],
                        scalar=p["scalar"])
     run = GroundRun(hag=p["hag"], classify=p["classify"], keep_classes=codes(p["keep_classes"]),
@@ -73,6 +77,7 @@ def ground_config(p: dict):
 def segment_config(p: dict):
     from fgcloud.inference.segment import SegmentRun
 
+    check_ranges("segment", p)
     return SegmentRun(weights=p["weights"], device=_v(p["device"]), threads=p["threads"],
                       tile_points=p.get("tile_points", 500_000), halo=p["halo"], write=_v(p["write"]),
                       probabilities=p["probabilities"], min_confidence=p["min_confidence"],
@@ -105,6 +110,9 @@ def make_stage(name: str, p: dict):
 
 
 STAGES = ("filter", "sample", "ground", "segment")
+#: options of a standalone command that a stage of ``fgcloud run`` cannot honour, and what to do instead
+COMMAND_ONLY = {("segment", "preview"): "a stage of fgcloud run draws no preview: run fgcloud preview on the "
+                                        "output after it"}
 #: options of a standalone command that belong to the whole run in ``fgcloud run``
 RUN_OPTIONS = ("inputs", "output", "force", "tmp_dir", "report", "quiet", "tile_points", "catalog", "resume",
                "executor", "scheduler", "retries", "bounds", "polygon")

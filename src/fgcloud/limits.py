@@ -1,0 +1,116 @@
+"""The valid range of every numeric option, checked when the options are parsed.
+
+A command's options (the CLI's, a ``fgcloud run`` stage's, a ``--pipeline`` TOML table's) go
+through ``check(command, params)`` before any config is built, so ``--radius 1e308`` is a
+one-line error naming the option, the value and the range, never an ``OverflowError`` deep in
+the tiling. The bounds are generous: far beyond any survey's sensible values, well inside what
+the arithmetic downstream (cells, tile margins, int64 grid indices) can hold. A light module
+(no numpy): ``filter``, ``sample`` and ``stats`` import it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from fgcloud.errors import OptionError
+
+
+@dataclass(frozen=True)
+class Range:
+    """``lo <= value <= hi`` (``lo < value`` where ``open_lo``), finite."""
+
+    lo: float
+    hi: float
+    open_lo: bool = False
+    unit: str = ""
+
+    def describe(self) -> str:
+        text = f"> {_num(self.lo)} and <= {_num(self.hi)}" if self.open_lo else f"{_num(self.lo)} to {_num(self.hi)}"
+        return f"{text} {self.unit}".rstrip()
+
+    def holds(self, value: float) -> bool:
+        # NaN fails every comparison, so it is out of every range
+        ok_lo = value > self.lo if self.open_lo else value >= self.lo
+        return bool(ok_lo and value <= self.hi and math.isfinite(value))
+
+
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
+#: metres: a neighbourhood, a cell or a margin larger than 10 km is no survey's
+METRES = 10_000.0
+TILE_POINTS = Range(1, 1_000_000_000, unit="points")
+JOBS = Range(-1, 1024)
+RETRIES = Range(0, 100)
+
+RANGES: dict[str, dict[str, Range]] = {
+    "filter": {
+        "radius": Range(0, 1000, open_lo=True, unit="metres"),
+        "min_neighbors": Range(0, 1023),
+        "sigma": Range(0, 1000, open_lo=True, unit="standard deviations"),
+        "k": Range(1, 1024),
+        "jobs": JOBS,
+        "tile_points": TILE_POINTS,
+        "retries": RETRIES,
+    },
+    "sample": {
+        "count": Range(0, 10**12, unit="points"),
+        "ratio": Range(0, 1),
+        "voxel_size": Range(0, METRES, open_lo=True, unit="metres"),
+        "radius": Range(0, 1000, open_lo=True, unit="metres"),
+        "k": Range(1, 1024),
+        "seed": Range(0, 2**63 - 1),
+        "jobs": JOBS,
+        "tile_points": TILE_POINTS,
+        "retries": RETRIES,
+    },
+    "ground": {
+        "cell": Range(0, 1000, open_lo=True, unit="metres"),
+        "slope": Range(0, 100, unit="(rise over run)"),
+        # the window is walked one raster cell at a time: 1 km is a building 2 km across
+        "window": Range(0, 1000, unit="metres"),
+        "threshold": Range(0, 1000, unit="metres"),
+        "scalar": Range(0, 1000, unit="metres"),
+        "retries": RETRIES,
+    },
+    "segment": {
+        "threads": Range(0, 1024),
+        "min_confidence": Range(0, 1),
+        "halo": Range(0, 1000, unit="metres"),
+        "workers": Range(0, 256),
+        "prefetch": Range(0, 256, unit="tiles"),
+        "batch_points": Range(-1, 1_000_000_000, unit="points"),
+        "tile_points": TILE_POINTS,
+        "retries": RETRIES,
+    },
+    "run": {"tile_points": TILE_POINTS, "retries": RETRIES},
+}
+
+
+def option_name(name: str) -> str:
+    """``min_neighbors`` -> ``--min-neighbors`` (``compile_`` -> ``--compile``)."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
+def check_value(option: str, value, valid: Range) -> None:
+    """One option against its range: an OptionError naming the option, the value and the range."""
+    if value is None or isinstance(value, bool):
+        return
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return  # not a number: the option's own parser says what it takes
+    except OverflowError:
+        number = math.inf
+    if not valid.holds(number):
+        shown = str(value) if isinstance(value, int) else f"{number:g}"
+        raise OptionError(f"{option} {shown}: out of range; valid: {valid.describe()}")
+
+
+def check(command: str, params: dict) -> None:
+    """Every numeric option of ``command`` in ``params`` (by parameter name) against its range."""
+    for name, valid in RANGES.get(command, {}).items():
+        if name in params:
+            check_value(option_name(name), params[name], valid)

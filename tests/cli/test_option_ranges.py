@@ -1,0 +1,117 @@
+"""Every numeric option is range-checked when it is parsed, on the command line and in a pipeline
+TOML alike; pipeline TOML of the wrong shape is a one-line error (issue 32, items 15, 16, 21)."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.limits import RANGES, Range, check_value
+from tests.conftest import FIXTURES
+
+runner = CliRunner()
+SRC = FIXTURES / "warsaw_small.las"
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def shown(text: str) -> str:
+    """A value as the error line shows it: as typed for integers and text, ``:g`` for floats."""
+    try:
+        return str(int(text))
+    except ValueError:
+        return f"{float(text):g}"
+
+
+def one_line_error(res, *words):
+    assert res.exit_code == 2, (res.exit_code, res.output, res.exception)
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.output, res.output
+    for word in words:
+        assert word in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize("args, option", [
+    (["filter", "--radius", "1e308"], "--radius"),
+    (["filter", "--sigma", "1e308"], "--sigma"),
+    (["filter", "--k", "1000000000"], "--k"),
+    (["sample", "--ratio", "0.5", "--radius", "1e308"], "--radius"),
+    (["sample", "--method", "voxel", "--voxel-size", "1e308"], "--voxel-size"),
+    (["sample", "--ratio", "0.5", "--seed", "-1"], "--seed"),
+    (["ground", "--window", "1e12"], "--window"),
+    (["ground", "--threshold", "nan"], "--threshold"),
+    (["segment", "--halo", "1e308"], "--halo"),
+    (["segment", "--prefetch", "-3"], "--prefetch"),
+    (["filter", "--tile-points", "0"], "--tile-points"),
+])
+def test_command_line_values_out_of_range(tmp_path, args, option):
+    command, *opts = args
+    res = invoke(command, SRC, "-o", tmp_path / "o.las", *opts)
+    line = one_line_error(res, option, shown(opts[-1]), "valid:")
+    assert not (tmp_path / "o.las").exists(), line
+
+
+@pytest.mark.parametrize("args, option", [
+    (["filter", "--radius", "1e308"], "--radius"),
+    (["segment", "--halo", "1e308"], "--halo"),
+])
+def test_stage_values_out_of_range(tmp_path, args, option):
+    res = invoke("run", SRC, "-o", tmp_path / "o.las", *args)
+    one_line_error(res, option, shown(args[-1]))
+
+
+def test_run_options_out_of_range(tmp_path):
+    res = invoke("run", SRC, "-o", tmp_path / "o.las", "--tile-points", "-5", "filter")
+    one_line_error(res, "--tile-points", "-5")
+
+
+def test_toml_values_out_of_range(tmp_path):
+    toml = tmp_path / "p.toml"
+    toml.write_text('[[stage]]\nname = "filter"\nradius = 1e308\n')
+    one_line_error(invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las"), "--radius", "1e+308", "valid:")
+    toml.write_text('[[stage]]\nname = "ground"\nwindow = 1e12\n')
+    one_line_error(invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las"), "--window")
+
+
+@pytest.mark.parametrize("body", ['stage = "filter"\n', "stage = [1, 2]\n", 'stage = ["filter"]\n',
+                                  "stage = 3\n", '[stage]\nname = "filter"\n'])
+def test_pipeline_toml_of_the_wrong_shape(tmp_path, body):
+    toml = tmp_path / "p.toml"
+    toml.write_text(body)
+    one_line_error(invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las"), str(toml),
+                   '[[stage]]', 'name = "filter"')
+
+
+def test_preview_in_a_pipeline_stage_is_an_error(tmp_path, tiny_weights):
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[[stage]]\nname = "segment"\nweights = "{tiny_weights}"\npreview = "{tmp_path / "p.png"}"\n')
+    one_line_error(invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las"), "--preview", "fgcloud preview")
+    res = invoke("run", SRC, "-o", tmp_path / "o.las", "segment", "--weights", tiny_weights, "--preview",
+                 tmp_path / "p.png")
+    one_line_error(res, "--preview")
+    assert not (tmp_path / "o.las").exists() and not (tmp_path / "p.png").exists()
+
+
+def test_every_range_message_names_option_value_and_range():
+    with pytest.raises(Exception, match=r"--radius 1e\+308: out of range; valid: > 0 and <= 1000 metres"):
+        check_value("--radius", 1e308, RANGES["filter"]["radius"])
+    check_value("--radius", "auto", RANGES["filter"]["radius"])  # not a number: its parser's business
+    assert Range(0, 1).holds(1) and not Range(0, 1, open_lo=True).holds(0) and not Range(0, 1).holds(float("nan"))
+
+
+def test_defaults_are_inside_their_ranges():
+    """Each command's own defaults pass its ranges (a range that refused a default would break every run)."""
+    import typer
+
+    commands = typer.main.get_command(app).commands
+    for command, ranges in RANGES.items():
+        if command == "run":
+            continue
+        params = {p.name: p.default for p in commands[command].params}
+        for name, valid in ranges.items():
+            assert name in params, (command, name)
+            check_value(name, params[name], valid)
