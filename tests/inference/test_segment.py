@@ -166,11 +166,12 @@ def test_out_of_domain_input_warns_once_and_reports_it(tmp_path):
     res = runner.invoke(app, ["segment", "-q", str(src), "-o", str(tmp_path / "o.laz"), "--weights", str(weights),
                               "--report", str(tmp_path / "r.json")])
     assert res.exit_code == 0, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    # a random-init model's labels may also be implausible (the collapse guard's line): only the domain line counts
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip() and "implausible labels" not in ln]
     assert len(lines) == 1 and "outside the model's training data" in lines[0] and "density" in lines[0]
     assert "multi-return" in lines[0]  # 84% of this forest tile's points are in multi-return pulses
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["domain"]["density"] < 1 and any("outside" in w for w in report["warnings"])
     # inside the domain: no warning
     res = runner.invoke(app, ["segment", "-q", str(SAMPLE), "-o", str(tmp_path / "s.laz"), "--weights", str(weights)])
-    assert res.exit_code == 0 and res.stderr.strip() == ""
+    assert res.exit_code == 0 and "outside the model's training data" not in res.stderr

@@ -22,6 +22,7 @@ import numpy as np
 
 from fgcloud.choices import WriteMode, values
 from fgcloud.errors import ImplausibleLabels, OptionError, OutputError
+from fgcloud.ground.run import last_return
 from fgcloud.inference.backends import BACKENDS
 from fgcloud.inference.predict import (
     COMPILE_AUTO_POINTS,
@@ -36,7 +37,7 @@ from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
 from fgcloud.models.pretrained import DEFAULT, PRETRAINED, resolve_weights
 from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, StageContext, run_pipeline
-from fgcloud.tiling.engine import convert_records, scatter
+from fgcloud.tiling.engine import convert_records, gather, release_pages, scatter
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud
 
 DEFAULT_WEIGHTS = PRETRAINED[DEFAULT].path()  # package data: found after a wheel install too
@@ -272,36 +273,42 @@ class SegmentStage(Stage):
         self.timings["prepare"] = predictor.timings["prepare"]
         self.timings["network"] = predictor.timings["network"]
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
-        if run.split_vegetation and "vegetation" in cmap.names and "ground" in cmap.names:
+        from fgcloud.inference.plausibility import Tally
+
+        tally = Tally(cmap.names)
+        split = run.split_vegetation and "vegetation" in cmap.names and "ground" in cmap.names
+        if split:
             t = time.perf_counter()
+            # with the model's DTM, the same pass over the tiles tallies the collapse guard's evidence
             _split_vegetation(tiled, self.pred, self.code, cmap.names.index("vegetation"), cmap.names.index("ground"),
-                              predictor.dtm)
+                              predictor.dtm, tally if predictor.dtm is not None else None)
             self.timings["vegetation_split"] = time.perf_counter() - t
         t = time.perf_counter()
-        self._guard(tiled, ctx.progress)
+        self._guard(tiled, tally if split and predictor.dtm is not None else None)
         self.timings["plausibility"] = time.perf_counter() - t
         self.counts = np.zeros(256, dtype=np.int64)
         self.keep = np.zeros(256, dtype=bool)
         self.keep[list(run.keep_classes)] = True
         ctx.timings.update({f"segment_{k}" if k in ("ground", "compile") else k: v for k, v in self.timings.items()})
 
-    def _guard(self, tiled: TiledCloud, progress: Progress | None) -> None:
-        """The collapse guard (``inference.plausibility``): the labels against the cloud's DTM and returns."""
-        from fgcloud.ground.run import last_return
+    def _guard(self, tiled: TiledCloud, tally=None) -> None:
+        """The collapse guard (``inference.plausibility``): the labels against the cloud's DTM and returns.
+        ``tally``: the evidence already counted (by ``_split_vegetation``), else counted here."""
         from fgcloud.inference.plausibility import Tally, judge
-        from fgcloud.tiling.engine import gather, release_pages
 
-        dtm = self.predictor.dtm
-        if dtm is None:  # a model without a DTM input: the guard computes one
-            from fgcloud.ground.dtm import GroundConfig
-            from fgcloud.ground.run import cloud_dtm
+        if tally is None:
+            dtm = self.predictor.dtm
+            if dtm is None:  # a model without a DTM input: the guard computes one
+                from fgcloud.ground.dtm import GroundConfig
+                from fgcloud.ground.run import cloud_dtm
 
-            dtm = cloud_dtm(tiled, GroundConfig(**self.predictor.ground))
-        tally = Tally(self.predictor.class_map.names)
-        for tile in tiled.tiles:
-            release_pages(self.pred)
-            core, _ = tile.load()
-            tally.add(gather(self.pred, core["index"]), dtm.height(core["x"], core["y"], core["z"]), last_return(core))
+                dtm = cloud_dtm(tiled, GroundConfig(**self.predictor.ground))
+            tally = Tally(self.predictor.class_map.names)
+            for tile in tiled.tiles:
+                release_pages(self.pred)
+                core, _ = tile.load()
+                tally.add(gather(self.pred, core["index"]), dtm.height(core["x"], core["y"], core["z"]),
+                          last_return(core))
         verdict = judge(tally)
         self.rep.plausibility = verdict
         if verdict["warning"] is None:
@@ -358,19 +365,23 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
 
 
 def _split_vegetation(tiled: TiledCloud, pred: np.ndarray, code: np.ndarray, veg: int, ground: int,
-                      dtm=None) -> None:
+                      dtm=None, tally=None) -> None:
     """ASPRS 3/4/5 for vegetation by height: above the cloud's DTM when the model has one (feature
-    set v3), else above the nearest predicted ground point (per tile)."""
+    set v3), else above the nearest predicted ground point (per tile). With a DTM, ``tally``
+    (``plausibility.Tally``) counts every core point's class, height and return on the way."""
     from fgcloud.spatial.knn import knn
-    from fgcloud.tiling.engine import gather, release_pages
 
     for tile in tiled.tiles:
         release_pages(pred)
         release_pages(code)
         if dtm is not None:
             core, _ = tile.load()
-            is_veg = np.flatnonzero(gather(pred, core["index"]) == veg)
-            hag = dtm.height(core["x"][is_veg], core["y"][is_veg], core["z"][is_veg])
+            classes = gather(pred, core["index"])
+            hag_all = dtm.height(core["x"], core["y"], core["z"])
+            if tally is not None:
+                tally.add(classes, hag_all, last_return(core))
+            is_veg = np.flatnonzero(classes == veg)
+            hag = hag_all[is_veg]
             scatter(core["index"][is_veg], (code, np.where(hag < VEGETATION_BREAKS[0], 3,
                                                            np.where(hag < VEGETATION_BREAKS[1], 4, 5)).astype(np.uint8)))
             continue
