@@ -140,3 +140,16 @@ def is_subsequence(rows: np.ndarray, of: np.ndarray) -> bool:
             return False
         j += 1
     return True
+
+
+def without_provenance(path: str | Path) -> tuple:
+    """A LAS/LAZ file as (header, VLRs, EVLRs, records) without fgcloud's provenance VLR (io/provenance.py),
+    the header fields that place the VLRs and points blanked: two outputs that differ only in what they
+    say about the command that wrote them compare equal."""
+    raw = read_raw(path)
+    header = bytearray(raw.header)
+    header[96:104] = bytes(8)  # offset to the points, VLR count
+    if len(header) >= 243:
+        header[235:243] = bytes(8)  # start of the EVLRs
+    vlrs = [v for v in raw.vlrs if v[2:18].rstrip(b"\0") != b"fgcloud"]
+    return bytes(header), vlrs, raw.evlrs, raw.records.tobytes()

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from fgcloud import __version__
 from fgcloud.cli.main import app
 from tests.conftest import FIXTURES, shared
 from tests.lasraw import is_subsequence, read_raw
@@ -46,12 +47,21 @@ def storage_vlr(v: bytes) -> bool:
     return v[2:18].rstrip(b"\0") in (b"laszip encoded", b"copc")
 
 
+def drop_provenance(vlrs: list[bytes]) -> list[bytes]:
+    """The VLRs without fgcloud's provenance VLR (io/provenance.py), which every output carries once, last
+    among the input's (a LASzip VLR the writer appends may follow)."""
+    mine = [i for i, v in enumerate(vlrs) if v[2:18].rstrip(b"\0") == b"fgcloud"]
+    assert len(mine) == 1, [v[2:18] for v in vlrs]
+    assert all(storage_vlr(v) for v in vlrs[mine[0] + 1:])
+    return vlrs[:mine[0]] + vlrs[mine[0] + 1:]
+
+
 def check_vlrs(src, dst, added: bool) -> None:
     """The output's VLRs are the input's, byte for byte and in order; only the LASzip VLR is the
     writer's, and only the Extra Bytes VLR that receives the added structs grows (its input bytes
     a prefix), or one Extra Bytes VLR is appended."""
     a = [v for v in read_raw(src).vlrs if not storage_vlr(v)]
-    b = [v for v in read_raw(dst).vlrs if not storage_vlr(v)]
+    b = [v for v in drop_provenance(read_raw(dst).vlrs) if not storage_vlr(v)]
     if not added:
         assert a == b
         return
@@ -192,7 +202,8 @@ def test_declared_vlr_count_too_large_invents_no_vlr(tmp_path):
     assert res.exit_code == 0, res.output
     assert "declares 3 VLRs but only 2" in res.stderr
     out = read_raw(tmp_path / "o.las")
-    assert len(out.vlrs) == 2 and out.vlrs == read_raw(src).vlrs[:2]
+    vlrs = drop_provenance(out.vlrs)
+    assert len(vlrs) == 2 and vlrs == read_raw(src).vlrs[:2]
 
 
 def test_duplicated_extra_bytes_vlr_reads_the_first(tmp_path):
@@ -214,7 +225,9 @@ def test_header_bytes_and_strings_kept_as_stored(tmp_path):
     res = invoke("sample", "-q", src, "-o", tmp_path / "o.laz", "--ratio", "1")
     assert res.exit_code == 0, res.output
     out = read_raw(tmp_path / "o.laz")
-    assert out.header[:94] == bytes(data[:94])
+    # every byte but the generating software, which says fgcloud wrote the file (io/provenance.py)
+    assert out.header[:58] == bytes(data[:58]) and out.header[90:94] == bytes(data[90:94])
+    assert out.header[58:90].rstrip(b"\0") == f"fgcloud {__version__}".encode()
     a = read_raw(src)
     assert (out.records == a.records).all()
     xyz = out.xyz_int() * np.array(out.scales) + np.array(out.offsets)

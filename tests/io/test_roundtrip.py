@@ -21,13 +21,14 @@ def copy_file(src, dst, fmt, chunk=777):
 
 
 def raw_vlrs(path):
-    """Every VLR's bytes, in order, except the ones that describe the storage (LASzip, COPC)."""
-    return [v for v in read_raw(path).vlrs if v[2:18].rstrip(b"\0") not in (b"laszip encoded", b"copc")]
+    """Every VLR's bytes, in order, except the ones that describe the storage (LASzip, COPC) and fgcloud's
+    provenance (io/provenance.py; tests/io/test_provenance.py)."""
+    return [v for v in read_raw(path).vlrs if v[2:18].rstrip(b"\0") not in (b"laszip encoded", b"copc", b"fgcloud")]
 
 
 def vlr_set(header):
     return [(v.user_id, v.record_id, v.record_data_bytes()) for v in header.vlrs
-            if v.user_id not in ("laszip encoded", "copc")]
+            if v.user_id not in ("laszip encoded", "copc", "fgcloud")]  # fgcloud: provenance (io/provenance.py)
 
 
 def extra_dims(header):
@@ -50,7 +51,8 @@ def test_las_laz_round_trip_identical_records(tmp_path, name, fmt):
     assert extra_dims(a.header) == extra_dims(b.header)
     ra, rb = read_raw(src), read_raw(dst)
     assert raw_vlrs(src) == raw_vlrs(dst)  # byte for byte, in order
-    assert ra.header[:94] == rb.header[:94]  # signature .. generating software, date: as stored
+    # signature .. system identifier, date: as stored; the generating software says fgcloud (io/provenance.py)
+    assert ra.header[:58] == rb.header[:58] and ra.header[90:94] == rb.header[90:94]
     assert (ra.records == rb.records).all()
 
 

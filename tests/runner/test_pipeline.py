@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
 from tests.conftest import FIXTURES, SAMPLE, shared
+from tests.lasraw import without_provenance
 
 runner = CliRunner()
 
@@ -18,7 +19,7 @@ def invoke(*args):
     return runner.invoke(app, [str(a) for a in args])
 
 
-def chain(tmp_path, src, stages: list[list[str]], suffix: str) -> bytes:
+def chain(tmp_path, src, stages: list[list[str]], suffix: str) -> tuple:
     """The standalone commands one after the other, each reading the previous one's output."""
     current = src
     for k, (name, *opts) in enumerate(stages):
@@ -26,7 +27,7 @@ def chain(tmp_path, src, stages: list[list[str]], suffix: str) -> bytes:
         res = invoke(name, "-q", current, "-o", out, *opts)
         assert res.exit_code == 0, (name, res.output)
         current = out
-    return current.read_bytes()
+    return without_provenance(current)
 
 
 CHAINS = {
@@ -48,7 +49,8 @@ def test_run_gives_the_bytes_of_the_piped_commands(tmp_path, name, tiny_weights)
     args = [a for s in stages for a in s]
     res = invoke("run", src, "-o", tmp_path / "run.laz", "-q", "--report", tmp_path / "r.json", *args)
     assert res.exit_code == 0, res.output
-    assert (tmp_path / "run.laz").read_bytes() == expected
+    # the same bytes but the provenance VLR, which names the command that wrote the file (io/provenance.py)
+    assert without_provenance(tmp_path / "run.laz") == expected
     report = json.loads((tmp_path / "r.json").read_text())
     assert [s["stage"] for s in report["stages"]] == [s[0] for s in stages]
 
@@ -63,7 +65,8 @@ def test_las_in_laz_out_and_pipeline_file(tmp_path, tiny_weights):
                     f'[[stage]]\nname = "segment"\nweights = "{tiny_weights}"\nsplit_vegetation = false\n')
     res = invoke("run", "--pipeline", toml, src, "-o", tmp_path / "p.laz", "-q")
     assert res.exit_code == 0, res.output
-    assert (tmp_path / "p.laz").read_bytes() == expected
+    # the same bytes but the provenance VLR, which names the command that wrote the file (io/provenance.py)
+    assert without_provenance(tmp_path / "p.laz") == expected
 
 
 def test_run_option_errors_are_one_line(tmp_path):

@@ -347,6 +347,8 @@ def stats(
 
 # -- convert ----------------------------------------------------------------------------------
 app.command("convert")(cli_errors(convert_cmd))
+# translate and raster register themselves on the app (cli/translate.py, cli/raster.py)
+from fgcloud.cli import translate as _translate  # noqa: E402, F401
 
 
 # -- filter -----------------------------------------------------------------------------------

@@ -41,6 +41,7 @@ def render_stats(r: dict) -> None:
     rows += [(f"{name} range", _fmt(v) if v else "-") for name, v in r["ranges"].items()]
     rows += [("extra dims", ", ".join(r["extra_dims"]) or "-"), ("VLRs / EVLRs", f"{r['vlrs']} / {r['evlrs']}"),
              ("duplicates", "-" if r["duplicates"] is None else f"{r['duplicates']:,}")]
+    rows += _provenance_rows(r)
     for k, v in rows:
         t.add_row(k, v)
     out.print(t)
@@ -52,6 +53,19 @@ def render_stats(r: dict) -> None:
     for code, n in r["classes"].items():
         c.add_row(code, r["class_names"][code], f"{n:,}", f"{100 * n / max(r['points'], 1):.2f}%")
     out.print(c)
+
+
+def _provenance_rows(r: dict) -> list[tuple[str, str]]:
+    """Who wrote the file: its generating software, and fgcloud's provenance VLR when it has one."""
+    rows = [("written by", r.get("generating_software") or "-")]
+    rec = r.get("provenance")
+    if rec:
+        model = f"; model {rec['model']} (sha256 {rec.get('weights_sha256', '?')[:12]})" if rec.get("model") else ""
+        rows.append(("fgcloud", f"{rec.get('version', '?')}: {rec.get('command') or 'command not recorded'}{model}"))
+        for step in rec.get("history") or []:
+            rows.append(("  earlier", f"{step.get('version', '?')}: {step.get('command') or '-'}"
+                         + (f"; model {step['model']}" if step.get("model") else "")))
+    return rows
 
 
 def _print_peer(result: dict) -> None:

@@ -182,7 +182,7 @@ class CopcSink:
         header.file_source_id = src.file_source_id
         header.uuid = src.uuid
         header.system_identifier = src.system_identifier
-        header.generating_software = "fgcloud"
+        header.generating_software = src.generating_software  # "fgcloud X.Y.Z" (io/provenance.py)
         header.creation_date = src.creation_date
         header.global_encoding.gps_time_type = src.global_encoding.gps_time_type  # week or adjusted standard time
         header.global_encoding.wkt = True  # COPC requires WKT (bit 4), whether or not a CRS is known

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fgcloud.classes import class_name
-from fgcloud.io import PointCloud
+from fgcloud.io import PointCloud, provenance
 
 MAX_DENSITY_CELLS = 10**8
 DUPLICATE_BUCKETS = 16
@@ -187,4 +187,6 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
         "vlrs": len(h.vlrs),
         "evlrs": len(h.evlrs or []),
         "duplicates": n_dup,
+        "generating_software": str(h.generating_software),
+        "provenance": provenance.find(list(h.vlrs) + list(h.evlrs or [])),  # fgcloud's VLR (io/provenance.py)
     }

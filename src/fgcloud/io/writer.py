@@ -33,6 +33,7 @@ from fgcloud.errors import InputError, OptionError, OutputError
 from fgcloud.io.laswriter import AddedDimension, LasSink
 from fgcloud.io.layout import Layout
 from fgcloud.io.ply import PlyWriter
+from fgcloud.io.provenance import stamp
 from fgcloud.io.reader import STDIO, PointCloud
 
 FORMATS = ("las", "laz", "ply")
@@ -350,7 +351,7 @@ class OutputSet:
         item = _Pending(str(target), tmp, dest, None)
         self._pending.append(item)
         try:
-            item.sink = open_sink(dest, out, fmt)
+            item.sink = open_sink(dest, stamp(out), fmt)  # provenance: what wrote it (io/provenance.py)
         except OutputError as exc:  # a format that cannot hold these points (COPC and waveforms): name the file
             raise OutputError(f"{target}: {exc}") from None
         return item.sink

@@ -291,6 +291,8 @@ class FileJob:
     chunk_points: int = 500_000
     #: ``--bounds``/``--polygon``: the file (and its neighbours' strips) cropped first
     crop: object | None = None
+    #: the command line the outputs record (io/provenance.py): the client's, also on a Dask worker
+    command: str | None = None
 
 
 #: one model per worker process, whatever the number of files it runs (keyed by the segment options)
@@ -337,8 +339,10 @@ def strip_job(path: str, entry: Entry, width: float, origin: tuple, folder: str,
 def file_job(job: FileJob, progress: Progress | None = None) -> dict:
     """Run one file of a catalog (in this process or a worker's): open it, take its neighbours' strips
     as context, run the stages, commit its output. Returns what the manifest and report need."""
+    from fgcloud.io import provenance
     from fgcloud.runner.pipeline import PipelineOptions, run_pipeline
 
+    provenance.use_command(job.command)
     t = time.perf_counter()
     cloud = _open(job.input, job.crop, job.tmp_dir)
     try:
@@ -367,6 +371,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
     """Each of ``clouds`` through the stages of ``stage_args`` (fresh per file), into ``folder``, with its
     neighbours as context (see the module docstring). ``executor`` runs the strip and file jobs (default:
     in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster)."""
+    from fgcloud.io import provenance
     from fgcloud.io.writer import check_target
     from fgcloud.runner.executor import LocalExecutor
     from fgcloud.runner.signals import committed, more_work
@@ -406,7 +411,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                                 # force: every target was checked above; one that exists now was written by an
                                 # earlier attempt of this job (a worker killed after its commit, then retried)
                                 neighbours, options.tile_points, True, options.tmp_dir,
-                                options.chunk_points, crop))
+                                options.chunk_points, crop, provenance.command_line()))
         by_index = {i: c for i, c in enumerate(clouds)}
         try:
             with more_work():  # a file's commit defers a stop signal; it stops the catalog once recorded

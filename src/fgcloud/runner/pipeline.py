@@ -29,6 +29,7 @@ import laspy
 import numpy as np
 
 from fgcloud.errors import OptionError, OutputError
+from fgcloud.io import provenance
 from fgcloud.io.laswriter import AddedDimension, LasSink
 from fgcloud.io.reader import PointCloud, open_cloud
 from fgcloud.io.writer import OutputHeader, check_suffix, format_for, naming_write_errors, output_header
@@ -83,6 +84,11 @@ class Stage:
 
     def halo(self) -> float | None:
         return None
+
+    def header(self, cloud: PointCloud, dims: list[AddedDimension]) -> OutputHeader:
+        """The header of this stage's output for ``cloud``'s points plus ``dims``: the input's; a stage that
+        moves the points (``translate --crs``) gives its own scales, offsets and CRS records."""
+        return output_header(cloud, dims, self.name_hint())
 
     def run(self, ctx: StageContext) -> None:
         """After tiling: tile jobs and global reductions, into ``ctx.columns``."""
@@ -188,7 +194,7 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
         output_header(c, added, next((s.name_hint() for s in stages if s.name_hint()), ""))
     report = PipelineReport(inputs=[c.name for c in clouds], outputs=targets + [t for _, ts in side for t in ts])
     t0 = time.perf_counter()
-    with run as job:
+    with run as job, provenance.stages(stages):  # outputs name the model a stage ran
         current = list(clouds)
         parts = segments(stages)
         for n, part in enumerate(parts):
@@ -243,7 +249,7 @@ def _run_segment(clouds: list[PointCloud], part: list[Stage], targets: list[str]
         dims, per_stage = [], []
         for stage in part:
             dims = dims + stage.added_dims()
-            per_stage.append(output_header(c, dims, stage.name_hint()))
+            per_stage.append(stage.header(c, dims))
         headers.append(per_stage)
     t = time.perf_counter()
     if targets is not None:

@@ -106,6 +106,10 @@ def make_stage(name: str, p: dict):
         from fgcloud.inference.segment import SegmentStage
 
         return SegmentStage(segment_config(p))
+    if name == "translate":  # fgcloud translate's catalog jobs (not a stage of fgcloud run)
+        from fgcloud.translate import TranslateStage, translate_config
+
+        return TranslateStage(translate_config(p))
     raise OptionError(f"unknown stage {name!r}: use {', '.join(STAGES)}")
 
 

@@ -1,0 +1,201 @@
+"""fgcloud translate: format conversion, selection (against masks computed here with laspy) and
+reprojection (against pyproj, and a round trip) on real files; streamed results equal whole-file ones."""
+
+from __future__ import annotations
+
+import laspy
+import numpy as np
+import pyproj
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.io import open_cloud
+from fgcloud.runner.pipeline import PipelineOptions, run_pipeline
+from fgcloud.translate import TranslateStage, translate_config
+from tests.conftest import FIXTURES, shared
+from tests.lasraw import read_raw
+
+runner = CliRunner()
+TILES = "als/ign/tiles_770500_6277500"
+IGN = f"{TILES}/test_data_77050_627755_LA93_IGN69.laz"  # EPSG:2154, LAS 1.4 pf8, 5 returns
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def one_line(res) -> str:
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, res.stderr
+    return lines[0]
+
+
+def attributes(las) -> dict:
+    return {n: np.asarray(las[n]) for n in las.point_format.dimension_names if n not in ("X", "Y", "Z")}
+
+
+def test_lambert93_to_utm31_and_back_stays_within_one_scale_unit(tmp_path):
+    src = shared(IGN)
+    res = invoke("translate", "-q", src, "-o", tmp_path / "utm.laz", "--crs", "EPSG:32631")
+    assert res.exit_code == 0, res.output
+    res = invoke("translate", "-q", tmp_path / "utm.laz", "-o", tmp_path / "back.laz", "--crs", "EPSG:2154")
+    assert res.exit_code == 0, res.output
+    a, utm, back = laspy.read(src), laspy.read(tmp_path / "utm.laz"), laspy.read(tmp_path / "back.laz")
+    assert utm.header.parse_crs().to_epsg() == 32631 and back.header.parse_crs().to_epsg() == 2154
+    # the UTM file holds pyproj's coordinates to half a scale unit (the grid of the output)
+    x, y = pyproj.Transformer.from_crs(2154, 32631, always_xy=True).transform(a.x, a.y)
+    np.testing.assert_array_equal(utm.header.scales, a.header.scales)  # metres to metres: the same grid
+    assert np.abs(np.asarray(utm.x) - x).max() <= 0.5 * utm.header.scales[0] + 1e-6
+    assert np.abs(np.asarray(utm.y) - y).max() <= 0.5 * utm.header.scales[1] + 1e-6
+    # and the round trip is within one scale unit of the original, Z unchanged to the integer
+    for axis in ("x", "y"):
+        assert np.abs(np.asarray(back[axis]) - np.asarray(a[axis])).max() <= a.header.scales[0] + 1e-6
+    np.testing.assert_array_equal(np.asarray(back.z), np.asarray(a.z))
+    for name, values in attributes(a).items():
+        np.testing.assert_array_equal(attributes(back)[name], values, err_msg=name)
+    # the input's other VLRs stay (liblas' stale WKT copy and the old WKT go; the target's WKT comes)
+    kinds = [(v.user_id, v.record_id) for v in utm.header.vlrs]
+    assert kinds.count(("LASF_Projection", 2112)) == 1 and ("liblas", 2112) not in kinds
+    assert utm.header.global_encoding.wkt
+
+
+def test_a_geographic_target_needs_to_be_asked_for(tmp_path):
+    src = shared(IGN)
+    res = invoke("translate", src, "-o", tmp_path / "geo.laz", "--crs", "EPSG:4326")
+    assert res.exit_code == 2
+    assert "--allow-geographic" in one_line(res) and not (tmp_path / "geo.laz").exists()
+    res = invoke("translate", "-q", src, "-o", tmp_path / "geo.laz", "--crs", "EPSG:4326", "--allow-geographic")
+    assert res.exit_code == 0, res.output
+    a, geo = laspy.read(src), laspy.read(tmp_path / "geo.laz")
+    assert geo.header.scales[0] <= 1e-7  # 1e-8 degrees: at most 1.1 mm, finer than the input's 1 cm
+    lon, lat = pyproj.Transformer.from_crs(2154, 4326, always_xy=True).transform(a.x, a.y)
+    assert np.abs(np.asarray(geo.x) - lon).max() <= geo.header.scales[0]
+    assert np.abs(np.asarray(geo.y) - lat).max() <= geo.header.scales[1]
+
+
+def test_feet_become_metres_in_z_too(tmp_path):
+    src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
+    res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")
+    assert res.exit_code == 0, res.output
+    a, m = laspy.read(src), laspy.read(tmp_path / "m.laz")
+    assert m.header.scales[0] == pytest.approx(0.001)  # 0.01 ft = 3 mm: the next power of ten below, in metres
+    np.testing.assert_allclose(np.asarray(m.z), np.asarray(a.z) * 0.3048, atol=m.header.scales[2])
+
+
+SELECTIONS = {
+    "keep 2,6": (["--keep-classes", "2,6"], lambda p: np.isin(p.classification, [2, 6])),
+    "drop 1,2": (["--drop-classes", "1,2"], lambda p: ~np.isin(p.classification, [1, 2])),
+    "first": (["--returns", "first"], lambda p: p.return_number == 1),
+    "last": (["--returns", "last"], lambda p: p.return_number == p.number_of_returns),
+    "only": (["--returns", "only"], lambda p: p.number_of_returns == 1),
+    "second": (["--returns", "2"], lambda p: p.return_number == 2),
+    "z": (["--range", "Z[30:40]"], lambda p: (p.z >= 30) & (p.z <= 40)),
+    "intensity open": (["--range", "Intensity(500:]"], lambda p: p.intensity > 500),
+    "not ground": (["--range", "Classification![2:2]"], lambda p: p.classification != 2),
+    "or within a dimension": (["--range", "Classification[2:2],Classification[6:6]"],
+                              lambda p: np.isin(p.classification, [2, 6])),
+    "and across": (["--range", "Z[:35],ReturnNumber[2:]", "--keep-classes", "5"],
+                   lambda p: (p.z <= 35) & (p.return_number >= 2) & (p.classification == 5)),
+}
+
+
+@pytest.mark.parametrize("name", SELECTIONS)
+def test_selection_keeps_the_points_a_laspy_mask_keeps(tmp_path, name):
+    src = shared(IGN)
+    args, mask = SELECTIONS[name]
+    res = invoke("translate", "-q", src, "-o", tmp_path / "s.laz", *args)
+    assert res.exit_code == 0, res.output
+    a = laspy.read(src)
+    keep = np.asarray(mask(a.points), dtype=bool)
+    assert 0 < keep.sum() < len(keep), "the selection must keep some points and drop others"
+    assert read_raw(tmp_path / "s.laz").records.tobytes() == read_raw(src).records[keep].tobytes()
+
+
+@pytest.mark.parametrize("chunk", [42, 51, 10_000])
+def test_streamed_in_odd_chunks_equals_the_whole_file(tmp_path, chunk):
+    cfg = translate_config({"crs": "EPSG:32631", "keep_classes": "2,5,6", "returns": "last", "range_": "Z[25:]"})
+    outs = []
+    for size in (chunk, 10**7):
+        out = tmp_path / f"c{size}.laz"
+        cloud = open_cloud(shared(IGN))
+        run_pipeline([cloud], str(out), [TranslateStage(cfg)], PipelineOptions(chunk_points=size))
+        outs.append(read_raw(out))
+    assert outs[0].records.tobytes() == outs[1].records.tobytes() and len(outs[0].records)
+
+
+@pytest.mark.parametrize("chain", [(".las", ".ply", ".laz"), (".copc.laz", ".las"), (".ply", ".copc.laz", ".laz")])
+def test_format_round_trips_keep_every_point_and_attribute(tmp_path, chain):
+    src = shared(IGN)
+    current = src
+    for k, suffix in enumerate(chain):
+        out = tmp_path / f"step{k}{suffix}"
+        res = invoke("translate", "-q", current, "-o", out)
+        assert res.exit_code == 0, res.output
+        current = out
+    a, b = laspy.read(src), laspy.read(current)
+    assert b.header.point_format.id == a.header.point_format.id and len(b.points) == len(a.points)
+    # COPC stores points by octree node: compare in a canonical order (the GPS time and position are unique here)
+    order = [np.lexsort((np.asarray(p.gps_time), np.asarray(p.Z), np.asarray(p.Y), np.asarray(p.X))) for p in (a, b)]
+    for name in a.point_format.dimension_names:
+        np.testing.assert_array_equal(np.asarray(b[name])[order[1]], np.asarray(a[name])[order[0]], err_msg=name)
+    np.testing.assert_allclose(np.asarray(b.x)[order[1]], np.asarray(a.x)[order[0]], atol=1e-9)
+    assert b.header.parse_crs().to_epsg() == 2154
+
+
+def test_extra_dimensions_survive_a_reprojection(tmp_path):
+    src = shared("als/ign/las_with_several_extra_byte_bloc.laz")  # two Extra Bytes VLRs
+    res = invoke("translate", "-q", src, "-o", tmp_path / "u.laz", "--crs", "EPSG:32631", "--keep-classes", "2")
+    assert res.exit_code == 0, res.output
+    a, b = read_raw(src), read_raw(tmp_path / "u.laz")
+    keep = laspy.read(src).classification == 2
+    # every byte after X/Y/Z (attributes and both extra-bytes blocks) as stored
+    assert b.records[:, 12:].tobytes() == a.records[np.asarray(keep)][:, 12:].tobytes()
+    eb = [v for v in b.vlrs if v[2:11] == b"LASF_Spec" and v[18:20] == b"\x04\x00"]
+    assert eb == [v for v in a.vlrs if v[2:11] == b"LASF_Spec" and v[18:20] == b"\x04\x00"]
+
+
+def test_a_catalog_and_a_merge(tmp_path):
+    files = [shared(f"{TILES}/test_data_77055_627755_LA93_IGN69.laz"),
+             shared(f"{TILES}/test_data_77060_627755_LA93_IGN69.laz")]
+    (tmp_path / "out").mkdir()
+    res = invoke("translate", "-q", *files, "-o", tmp_path / "out", "--crs", "EPSG:32631", "--drop-classes", "1")
+    assert res.exit_code == 0, res.output
+    for f in files:
+        a, b = laspy.read(f), laspy.read(tmp_path / "out" / f.name)
+        assert len(b.points) == int((a.classification != 1).sum()) and b.header.parse_crs().to_epsg() == 32631
+    res = invoke("translate", "-q", *files, "-o", tmp_path / "merged.laz", "--catalog", "merge")
+    assert res.exit_code == 0, res.output
+    merged = laspy.read(tmp_path / "merged.laz")
+    assert len(merged.points) == sum(laspy.read(f).header.point_count for f in files)
+
+
+def test_in_crs_assigns_a_crs_without_moving_a_point(tmp_path):
+    src = FIXTURES / "warsaw_small.las" if (FIXTURES / "warsaw_small.las").exists() else shared("als/pdal/sample_c.las")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "a.las", "--in-crs", "EPSG:2180")
+    assert res.exit_code == 0, res.output
+    out = laspy.read(tmp_path / "a.las")
+    assert out.header.parse_crs().to_epsg() == 2180
+    assert read_raw(tmp_path / "a.las").records.tobytes() == read_raw(src).records.tobytes()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--crs", "EPSG:999999"], "--crs 'EPSG:999999'"),
+    (["--range", "Z[0-100]"], "expected DIMENSION[MIN:MAX]"),
+    (["--range", "Z[10:0]"], "above the maximum"),
+    (["--range", "Colour[0:1]"], "does not have"),
+    (["--returns", "middle"], "first, last, only"),
+    (["--keep-classes", "2,x"], "--keep-classes"),
+])
+def test_option_errors_are_one_line_and_write_nothing(tmp_path, args, message):
+    res = invoke("translate", shared(IGN), "-o", tmp_path / "o.laz", *args)
+    assert res.exit_code == 2
+    assert message in one_line(res) and not (tmp_path / "o.laz").exists()
+
+
+def test_a_file_without_crs_cannot_be_reprojected(tmp_path):
+    src = shared("als/pdal/sample_c.las")
+    res = invoke("translate", src, "-o", tmp_path / "o.laz", "--crs", "EPSG:32631")
+    assert res.exit_code == 2
+    line = one_line(res)
+    assert str(src) in line and "--in-crs" in line
