@@ -1,0 +1,430 @@
+"""Noise detectors for the noise real ALS has, beside the paper's Algorithm 1 (``outlier.py``).
+
+Every detector is a ``filter --method`` and they compose (``--method elm,dtm``: a point is noise when
+any of them says so). Two kinds, by what they need to be exact whatever the tiling:
+
+* **raster detectors** (``elm``, the low half of ``dtm``) read one raster per cloud, built in one
+  streaming pass over every record (as ``fgcloud ground`` builds its DTM): a point's verdict depends
+  on the raster and the point only, never on a tile;
+* **tile detectors** (``ivf``, the high half of ``dtm``) look at a point's neighbours: they run in the
+  tile jobs on core + halo, with a halo wide enough that every core point sees what it would see in
+  the whole cloud (the reason for each halo is given where it is computed).
+
+What each finds (docs/filter.md has the measurements):
+
+``elm``  extended local minimum, read after PDAL ``filters.elm``: on a grid of ``elm_cell`` metres, a
+         point more than ``elm_threshold`` below the lowest point of every one of its cell's 8 neighbours
+         is low noise (7). (PDAL walks a cell's points upwards and stops at the first that passes; with
+         one reference per cell that is the same set.) Finds isolated low points and low clusters
+         smaller than a cell; flags real ground in the bottom cell of a valley steeper than
+         threshold / cell.
+``ivf``  isolated voxel filter, after lidR ``ivf(res, n)``: voxels of ``ivf_res`` metres; a point with at
+         most ``ivf_n`` other points in its 3 x 3 x 3 voxel block is noise (7 below the block's other
+         points, else 18). Finds isolated points anywhere; blind to clusters of more than n points.
+``dtm``  against fgcloud's own DTM (SMRF, ``fgcloud.ground.dtm``) made robust to low clusters first:
+         cells of the minimum surface lower than the whole ring of cells around them (rings of 1, 2, 4
+         and 8 cells) by ``dtm_low`` are pits; pits are grouped into connected components and a
+         component up to ``pit_area`` m2 is dropped from the surface before SMRF (a low cluster of tens
+         of points pulls a plain DTM down with it, and then hides under it). Then a point more than
+         ``dtm_low + 1.25 * slope`` below the DTM is low noise (7); and a point of a small connected
+         component (voxels of ``cluster_voxel`` metres, 26-connected; at most ``cluster_points``
+         points and ``cluster_size`` metres across) whose lowest point is more than ``dtm_high``
+         above the DTM is high noise (18): birds, clouds, multipath returns, with the gap under them
+         that a tree crown, a pylon or a roof does not have.
+``paper`` Algorithm 1 (``outlier.py``), unchanged.
+
+Nothing here finds noise that lies on the surface among dense neighbours (most of the IGN class 65 and
+St_Barth class 7 in ../shared/data): no geometric test can, without flagging the surface itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numba import njit
+
+from fgcloud.errors import OptionError
+from fgcloud.ground.dtm import Dtm, GroundConfig, RasterGrid, build_dtm
+
+#: per-point flags, one bit per detector (a uint8 column)
+PAPER, ELM, IVF, DTM_LOW, DTM_HIGH, BELOW = 1, 2, 4, 8, 16, 32
+METHODS = ("paper", "elm", "ivf", "dtm")
+#: ``--method auto``: the combination with the best score under the rule in docs/filter.md
+#: ("How auto was chosen"), fixed before it was scored; benchmarks/filter_methods.py re-scores it.
+AUTO = ("elm", "dtm")
+LOW_NOISE, HIGH_NOISE = 7, 18
+#: ring radii (cells) of the pit test: a low cluster up to 16 cells across lies inside the largest ring
+PIT_RINGS = (1, 2, 4, 8, 16)
+#: voxel keys: 21 bits per axis, biased so that coordinates a little below the origin stay positive
+_BIAS = 1 << 20
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    """``"elm,dtm"`` -> ("elm", "dtm"); ``auto`` expands to ``AUTO``. Order and duplicates do not matter."""
+    names = [t.strip().lower() for t in str(text).split(",") if t.strip()]
+    out: list[str] = []
+    for name in names:
+        if name == "auto":
+            out += AUTO
+        elif name in METHODS:
+            out.append(name)
+        else:
+            raise OptionError(f"--method {text!r}: unknown method {name!r}; use auto or a comma list of "
+                              f"{', '.join(METHODS)}")
+    if not out:
+        raise OptionError(f"--method {text!r}: give at least one of auto, {', '.join(METHODS)}")
+    return tuple(m for m in METHODS if m in out)
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Which detectors run, and their parameters (metres unless said; see the module docstring)."""
+
+    methods: tuple[str, ...] = ("paper",)
+    elm_cell: float = 10.0
+    elm_threshold: float = 1.0
+    ivf_res: float = 5.0
+    ivf_n: int = 6
+    dtm_low: float = 1.0
+    dtm_high: float = 10.0
+    pit_area: float = 400.0
+    cluster_voxel: float = 2.0
+    cluster_points: int = 500
+    cluster_size: float = 20.0
+
+    def __post_init__(self) -> None:
+        for m in self.methods:
+            if m not in METHODS:
+                raise OptionError(f"--method: unknown method {m!r}; use {', '.join(METHODS)}")
+        if not self.methods:
+            raise OptionError("--method: give at least one method")
+        for name in ("elm_cell", "elm_threshold", "ivf_res", "dtm_low", "dtm_high", "pit_area", "cluster_voxel",
+                     "cluster_size"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise OptionError(f"--{name.replace('_', '-')} must be a positive number (got {v})")
+        if self.ivf_n < 0 or self.cluster_points < 1:
+            raise OptionError(f"--ivf-n must be >= 0 and the cluster size >= 1 (got {self.ivf_n}, "
+                              f"{self.cluster_points})")
+
+    @property
+    def rasters(self) -> bool:
+        return "elm" in self.methods or "dtm" in self.methods
+
+    @property
+    def tiles(self) -> bool:
+        return "ivf" in self.methods or "dtm" in self.methods
+
+    def halo(self) -> float:
+        """The halo the tile detectors need (0 for none).
+
+        ivf: a point's 3 x 3 x 3 block reaches up to two voxels from it (it may sit at its voxel's edge).
+        dtm (high): a component that is noise is at most ``cluster_size`` across, so with this halo it
+        lies wholly in the tile's core + halo and at least three voxels from the halo's outer edge;
+        one that reaches the edge band (two voxels) is too wide to be noise in any tile."""
+        h = 0.0
+        if "ivf" in self.methods:
+            h = max(h, 2 * self.ivf_res)
+        if "dtm" in self.methods:
+            h = max(h, self.cluster_size + 3 * self.cluster_voxel)
+        return h
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["methods"] = list(self.methods)
+        return d
+
+
+# -- rasters (one per cloud) -------------------------------------------------------------------
+class NoiseRasters:
+    """The per-cloud rasters of ``elm`` and ``dtm``, filled by ``add`` over every point, then ``finish``.
+
+    x0, y0 : the raster origin (metres, the cloud's block coordinates); ``extent`` its far corner.
+    """
+
+    def __init__(self, x0: float, y0: float, x1: float, y1: float, density: float, cfg: NoiseConfig) -> None:
+        self.cfg = cfg
+        self.ground_cfg = GroundConfig()
+        lo, hi = np.array([x0, y0]), np.array([x1, y1])
+        self.dtm_grid = RasterGrid(lo, hi, self.ground_cfg.cell_for(density))
+        self.elm_grid = RasterGrid(lo, hi, cfg.elm_cell)
+        self.dtm_zmin = self.dtm_grid.empty()
+        self.elm_zmin = self.elm_grid.empty()
+        self.dtm: Dtm | None = None
+        self.elm_ref: np.ndarray | None = None
+        self.pits = 0
+
+    def add(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> None:
+        if "dtm" in self.cfg.methods:
+            self.dtm_grid.add(self.dtm_zmin, x, y, z)
+        if "elm" in self.cfg.methods:
+            self.elm_grid.add(self.elm_zmin, x, y, z)
+
+    def finish(self) -> None:
+        if "dtm" in self.cfg.methods:
+            zmin = np.where(np.isfinite(self.dtm_zmin), self.dtm_zmin, np.nan)
+            pits = pit_cells(zmin, self.cfg.dtm_low, self.cfg.pit_area / self.dtm_grid.cell ** 2)
+            self.pits = int(pits.sum())
+            clean = np.where(pits, np.inf, self.dtm_zmin)
+            self.dtm = build_dtm(clean, self.dtm_grid, self.ground_cfg)
+        if "elm" in self.cfg.methods:
+            self.elm_ref = neighbour_minimum(self.elm_zmin)
+
+    def flags(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """ELM | DTM_LOW per point. (n,) uint8."""
+        out = np.zeros(len(x), np.uint8)
+        z = np.asarray(z, np.float64)
+        if self.elm_ref is not None:
+            g = self.elm_grid
+            i = np.clip(np.floor((np.asarray(x) - g.x0) / g.cell).astype(np.int64), 0, g.nx - 1)
+            j = np.clip(np.floor((np.asarray(y) - g.y0) / g.cell).astype(np.int64), 0, g.ny - 1)
+            out[z < self.elm_ref[i, j] - self.cfg.elm_threshold] |= ELM
+        if self.dtm is not None:
+            ground, slope = self.dtm.at(x, y)
+            out[z < ground - (self.cfg.dtm_low + self.ground_cfg.scalar * slope)] |= DTM_LOW
+        return out
+
+
+def neighbour_minimum(zmin: np.ndarray) -> np.ndarray:
+    """The lowest value of each cell's 8 neighbours (inf where none is filled). (nx, ny) float64."""
+    a = np.pad(zmin.astype(np.float64), 1, constant_values=np.inf)
+    nx, ny = zmin.shape
+    out = np.full((nx, ny), np.inf)
+    for di in (0, 1, 2):
+        for dj in (0, 1, 2):
+            if di == 1 and dj == 1:
+                continue
+            np.minimum(out, a[di : di + nx, dj : dj + ny], out=out)
+    return out
+
+
+def ring_minimum(a: np.ndarray, r: int) -> np.ndarray:
+    """Minimum over the square ring of cells at Chebyshev distance exactly ``r``. a : (nx, ny), inf = empty."""
+    from scipy.ndimage import minimum_filter1d
+
+    size = 2 * r + 1
+    rows = minimum_filter1d(a, size, axis=1, mode="constant", cval=np.inf)  # [i, j]: min of a[i, j-r..j+r]
+    cols = minimum_filter1d(a, size, axis=0, mode="constant", cval=np.inf)
+    out = np.full(a.shape, np.inf)
+    out[r:] = np.minimum(out[r:], rows[:-r])  # row i - r
+    out[:-r] = np.minimum(out[:-r], rows[r:])  # row i + r
+    out[:, r:] = np.minimum(out[:, r:], cols[:, :-r])
+    out[:, :-r] = np.minimum(out[:, :-r], cols[:, r:])
+    return out
+
+
+def pit_cells(zmin: np.ndarray, depth: float, max_cells: float) -> np.ndarray:
+    """Cells of the minimum surface (NaN = empty) lying more than ``depth`` below the whole ring around
+    them at some radius of ``PIT_RINGS``, grouped into 8-connected components; components of at most
+    ``max_cells`` cells are pits (a larger one is a real depression: a quarry, a pond basin). (nx, ny) bool.
+
+    A ring, not a window minimum: on a plane the ring's lowest cell is below its centre, and a valley or a
+    ditch crosses the ring, so neither is a pit; a cluster narrower than the ring is one. The rings go from
+    small to wide, each on the surface without the pits already found: one low point in a wide ring would
+    otherwise hide a cluster inside it."""
+    from scipy import ndimage
+
+    a = np.where(np.isfinite(zmin), zmin, np.inf).astype(np.float64)
+    low = np.zeros(a.shape, bool)
+    for r in PIT_RINGS:  # small rings first; their pits leave the surface before the wider rings look
+        if r >= max(a.shape):
+            break
+        ring = ring_minimum(np.where(low, np.inf, a), r)
+        low |= np.isfinite(a) & np.isfinite(ring) & (a < ring - depth)
+    if not low.any():
+        return low
+    labels, n = ndimage.label(low, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    keep = sizes <= max_cells
+    keep[0] = False
+    return keep[labels]
+
+
+# -- tile detectors ----------------------------------------------------------------------------
+def voxel_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: float) -> np.ndarray:
+    """int64 keys of the voxels of ``size`` metres holding the points (grid at the cloud origin)."""
+    i = np.floor(np.asarray(x, np.float64) / size).astype(np.int64) + _BIAS
+    j = np.floor(np.asarray(y, np.float64) / size).astype(np.int64) + _BIAS
+    k = np.floor(np.asarray(z, np.float64) / size).astype(np.int64) + _BIAS
+    return (i << 42) | (j << 21) | k
+
+
+def _offsets(forward: bool) -> np.ndarray:
+    out = []
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for dk in (-1, 0, 1):
+                out.append((di << 42) + (dj << 21) + dk)
+    out = np.array(sorted(out), dtype=np.int64)
+    return out[out > 0] if forward else out
+
+
+def ivf_flags(x, y, z, n_core: int, cfg: NoiseConfig) -> np.ndarray:
+    """IVF (| BELOW) for the first ``n_core`` of the points (core then halo). (n_core,) uint8.
+
+    A point is noise when its 3 x 3 x 3 voxel block holds at most ``ivf_n`` points besides itself."""
+    keys = voxel_keys(x, y, z, cfg.ivf_res)
+    u, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
+    zsum = np.bincount(inv, weights=np.asarray(z, np.float64), minlength=len(u))
+    block = np.zeros(len(u), np.int64)
+    bz = np.zeros(len(u))
+    for off in _offsets(False):
+        pos = np.minimum(np.searchsorted(u, u + off), len(u) - 1)
+        hit = u[pos] == u + off
+        block[hit] += cnt[pos[hit]]
+        bz[hit] += zsum[pos[hit]]
+    c = inv[:n_core]
+    others = block[c] - 1
+    out = np.zeros(n_core, np.uint8)
+    noise = others <= cfg.ivf_n
+    out[noise] = IVF
+    zc = np.asarray(z[:n_core], np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_others = (bz[c] - zc) / others
+    out[noise & (others > 0) & (zc < mean_others)] |= BELOW
+    return out
+
+
+@njit(cache=True)
+def _find(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def _union_pairs(parent, a, b):  # pragma: no cover - compiled
+    for t in range(len(a)):
+        ra, rb = _find(parent, a[t]), _find(parent, b[t])
+        if ra != rb:
+            if ra < rb:
+                parent[rb] = ra
+            else:
+                parent[ra] = rb
+
+
+@njit(cache=True)
+def _roots(parent):  # pragma: no cover - compiled
+    out = np.empty(len(parent), np.int64)
+    for i in range(len(parent)):
+        out[i] = _find(parent, i)
+    return out
+
+
+def components(x, y, z, size: float) -> np.ndarray:
+    """Component label of each point: points in 26-adjacent voxels of ``size`` metres are connected. (n,) int64."""
+    keys = voxel_keys(x, y, z, size)
+    u, inv = np.unique(keys, return_inverse=True)
+    parent = np.arange(len(u), dtype=np.int64)
+    for off in _offsets(True):
+        pos = np.minimum(np.searchsorted(u, u + off), len(u) - 1)
+        hit = np.flatnonzero(u[pos] == u + off)
+        _union_pairs(parent, hit.astype(np.int64), pos[hit].astype(np.int64))
+    return _roots(parent)[inv]
+
+
+def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float, float] | None,
+               halo: float, cfg: NoiseConfig) -> np.ndarray:
+    """DTM_HIGH for the first ``n_core`` points (core then halo): small floating components (module docstring).
+
+    bounds : the tile's core rectangle (x0, y0, x1, y1), or None for the whole cloud. A component with a
+    point in the outer band of core + halo (two voxels wide) may go on outside and is never noise: one
+    that is noise in the whole cloud is narrower than ``cluster_size`` and never reaches the band."""
+    out = np.zeros(n_core, np.uint8)
+    if len(x) == 0 or n_core == 0:
+        return out
+    x, y, z = (np.asarray(a, np.float64) for a in (x, y, z))
+    lab = components(x, y, z, cfg.cluster_voxel)
+    u, inv, cnt = np.unique(lab, return_inverse=True, return_counts=True)
+    m = len(u)
+    xmin = np.full(m, np.inf)
+    xmax = np.full(m, -np.inf)
+    ymin, ymax, zlow = xmin.copy(), xmax.copy(), np.full(m, np.inf)
+    np.minimum.at(xmin, inv, x)
+    np.maximum.at(xmax, inv, x)
+    np.minimum.at(ymin, inv, y)
+    np.maximum.at(ymax, inv, y)
+    np.minimum.at(zlow, inv, z)
+    small = (cnt <= cfg.cluster_points) & (xmax - xmin <= cfg.cluster_size) & (ymax - ymin <= cfg.cluster_size)
+    if bounds is not None:
+        band = 2 * cfg.cluster_voxel
+        x0, y0, x1, y1 = bounds
+        edge = (x < x0 - halo + band) | (x > x1 + halo - band) | (y < y0 - halo + band) | (y > y1 + halo - band)
+        touches = np.zeros(m, bool)
+        touches[inv[edge]] = True
+        small &= ~touches
+    cand = np.flatnonzero(small)
+    if len(cand) == 0:
+        return out
+    # the DTM under each candidate component's lowest point
+    lowest = np.full(m, -1, np.int64)
+    order = np.lexsort((y, x, z, inv))  # by component, then z (ties by position: the same in every tile)
+    first = np.r_[0, np.flatnonzero(np.diff(inv[order])) + 1]
+    lowest[inv[order[first]]] = order[first]
+    p = lowest[cand]
+    ground, _ = dtm.at(x[p], y[p])
+    high = np.zeros(m, bool)
+    high[cand[zlow[cand] - ground > cfg.dtm_high]] = True
+    out[high[inv[:n_core]]] = DTM_HIGH
+    return out
+
+
+def tile_flags(x, y, z, n_core: int, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig) -> np.ndarray:
+    """IVF | DTM_HIGH | BELOW for the core points of one tile (or of a whole cloud). (n_core,) uint8."""
+    out = np.zeros(n_core, np.uint8)
+    if "ivf" in cfg.methods:
+        out |= ivf_flags(x, y, z, n_core, cfg)
+    if "dtm" in cfg.methods and dtm is not None:
+        out |= high_flags(x, y, z, n_core, dtm, bounds, halo, cfg)
+    return out
+
+
+def noise_classes(flags: np.ndarray, paper_low: np.ndarray | None = None) -> np.ndarray:
+    """ASPRS class (7 or 18) per flagged point, 0 where none: low detectors first, then high, then
+    ivf's and the paper's own side (``paper_low``: below the neighbours' mean height). (n,) uint8."""
+    out = np.zeros(len(flags), np.uint8)
+    paper = (flags & PAPER) != 0
+    if paper_low is not None:
+        out[paper] = np.where(paper_low[paper], LOW_NOISE, HIGH_NOISE)
+    ivf = (flags & IVF) != 0
+    out[ivf] = np.where((flags[ivf] & BELOW) != 0, LOW_NOISE, HIGH_NOISE)
+    out[(flags & DTM_HIGH) != 0] = HIGH_NOISE
+    out[(flags & (ELM | DTM_LOW)) != 0] = LOW_NOISE
+    return out
+
+
+def is_noise(flags: np.ndarray) -> np.ndarray:
+    return (flags & (PAPER | ELM | IVF | DTM_LOW | DTM_HIGH)) != 0
+
+
+def detect_array(xyz: np.ndarray, cfg: NoiseConfig, density: float | None = None) -> np.ndarray:
+    """Whole-cloud reference of the raster and tile detectors (not ``paper``) on one array.
+
+    xyz : (n, 3) float64 metres, shifted by the cloud origin as the tiler does (``floor`` of the minimum).
+    Returns the flags, (n,) uint8. The raster origin is the tiler's histogram grid (``Grid.covering``)."""
+    from fgcloud.ground.dtm import occupied_density
+    from fgcloud.tiling.plan import Grid
+
+    xyz = np.asarray(xyz, np.float64)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    n = len(x)
+    out = np.zeros(n, np.uint8)
+    if n == 0:
+        return out
+    if density is None:
+        density = occupied_density(x, y)
+    dtm = None
+    if cfg.rasters:
+        grid = Grid.covering(np.array([x.min(), y.min()]), np.array([x.max(), y.max()]))
+        rasters = NoiseRasters(grid.x0, grid.y0, grid.x0 + grid.nx * grid.cell, grid.y0 + grid.ny * grid.cell,
+                               density, cfg)
+        rasters.add(x, y, z)
+        rasters.finish()
+        out |= rasters.flags(x, y, z)
+        dtm = rasters.dtm
+    if cfg.tiles:
+        out |= tile_flags(x, y, z, n, dtm, None, 0.0, cfg)
+    return out
