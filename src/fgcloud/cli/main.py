@@ -348,6 +348,7 @@ def stats(
 # -- convert ----------------------------------------------------------------------------------
 app.command("convert")(cli_errors(convert_cmd))
 # translate and raster register themselves on the app (cli/translate.py, cli/raster.py)
+from fgcloud.cli import raster as _raster  # noqa: E402, F401
 from fgcloud.cli import translate as _translate  # noqa: E402, F401
 
 
@@ -363,7 +364,8 @@ def filter_cmd(
     k: Annotated[int, typer.Option("--k", help="Cap on neighbours per point (the k nearest within r).")] = 16,
     upper_only: Annotated[bool, typer.Option("--upper-only", help="One-sided test (reject only d > mu + m sigma).")] = False,
     statistic: Annotated[Statistic, typer.Option("--statistic", help="mu/sigma over per-point means or over all pairs (Eqs. 1-2).")] = Statistic.point,
-    action: Annotated[Action, typer.Option("--action", help="remove, classify (noise class) or withhold (flag).")] = Action.remove,
+    method: Annotated[str, typer.Option("--method", help="auto, or a comma list of paper (Algorithm 1), elm, ivf, dtm (docs/filter.md).")] = "auto",
+    action: Annotated[Action, typer.Option("--action", help="classify (noise class 7/18, the default), remove, or withhold (flag).")] = Action.classify,
     noise_class: Annotated[str, typer.Option("--noise-class", help="7, 18, or auto (7 below the neighbourhood, 18 above).")] = "auto",
     rejected: Annotated[Optional[str], typer.Option("--rejected", help="Write removed points to this file.")] = None,
     density_dim: Annotated[Optional[str], typer.Option("--density-dim", help="Add the neighbour count N^r as an extra dimension of this name.")] = None,
@@ -381,11 +383,12 @@ def filter_cmd(
     polygon: PolygonOpt = None,
     quiet: Quiet = False,
 ) -> None:
-    """Remove (or classify/withhold) noise and outliers: the paper's radius + Gaussian filter, exact across tiles.
+    """Classify (or remove/withhold) noise: low points, birds, artefact clusters, the paper's filter; exact across tiles.
 
     \b
-    fgcloud filter city.laz -o clean.laz --rejected noise.laz --report filter.json
-    fgcloud filter city.laz -o classified.laz --action classify --noise-class auto
+    fgcloud filter city.laz -o classified.laz                  # auto methods, noise -> class 7 / 18
+    fgcloud filter city.laz -o clean.laz --action remove --rejected noise.laz --report filter.json
+    fgcloud filter city.laz -o paper.laz --method paper         # the paper's Algorithm 1 alone
     fgcloud filter tiles/ -o cleaned/ --resume       # a catalog, one output each
     pdal translate in.las - | fgcloud filter - -o - | fgcloud stats --json -
     """
@@ -405,11 +408,7 @@ def filter_cmd(
     if not quiet and rep.points_in == 0:
         say("fgcloud filter: the input has no points; the outputs are empty")
     elif not quiet:
-        say(
-            f"fgcloud filter: {rep.points_in} points, kept {rep.kept}, rejected {rep.rejected} "
-            f"({rep.rejected_isolated} isolated, {rep.rejected_gaussian} outside mu+-{sigma:g} sigma); "
-            f"r = {rep.config['radius']:.3f} m, mu = {rep.model['mu']:.4f}, sigma = {rep.model['sigma']:.4f}",
-        )
+        say(f"fgcloud filter: {rep.summary()}")
 
 
 # -- sample -----------------------------------------------------------------------------------
