@@ -92,5 +92,8 @@ def translate_cmd(
                       merge=merge))
     if rep is None or quiet:
         return
-    moved = f"; {rep.crs['source']} -> {rep.crs['target']}" if rep.crs else ""
+    moved = ""
+    if rep.crs:
+        moved = f"; CRS set to {rep.crs['target']}" if rep.crs["assigned"] else \
+            f"; {rep.crs['source']} -> {rep.crs['target']}"
     say(f"fgcloud translate: kept {rep.points_out:,} of {rep.points_in:,} points{moved}")

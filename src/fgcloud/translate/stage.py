@@ -92,7 +92,7 @@ class TranslateStage(Stage):
             plan = reproject.plan(cloud, self.target, self.source, self.cfg.allow_geographic)
         made = plan.header(out)
         self._plans[id(made)] = (made, plan)
-        self.rep.crs = {"source": plan.source.name, "target": plan.target.name,
+        self.rep.crs = {"source": plan.source.name, "target": plan.target.name, "assigned": plan.transformer is None,
                         "scales": plan.scales.tolist(), "offsets": plan.offsets.tolist()}
         return made
 
