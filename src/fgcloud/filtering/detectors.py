@@ -13,9 +13,11 @@ any of them says so). Two kinds, by what they need to be exact whatever the tili
 What each finds (docs/filter.md has the measurements):
 
 ``elm``  extended local minimum, read after PDAL ``filters.elm``: on a grid of ``elm_cell`` metres, a
-         point more than ``elm_threshold`` below the lowest point of every one of its cell's 8 neighbours
-         is low noise (7). (PDAL walks a cell's points upwards and stops at the first that passes; with
-         one reference per cell that is the same set.) Finds isolated low points and low clusters
+         point more than ``elm_threshold`` below the lowest *good* point of every one of its cell's 8
+         neighbours is low noise (7). A cell's lowest good point is found by the same test, repeated
+         until nothing changes (PDAL walks a cell's points upwards and stops at the first that passes),
+         over the ``ELM_KEEP`` lowest points of each cell (a fixed buffer per cell: flat memory); a cell
+         whose buffer is all noise gives no reference. Finds isolated low points and low clusters
          smaller than a cell; flags real ground in the bottom cell of a valley steeper than
          threshold / cell.
 ``ivf``  isolated voxel filter, after lidR ``ivf(res, n)``: voxels of ``ivf_res`` metres; a point with at
@@ -57,6 +59,8 @@ AUTO = ("elm", "dtm")
 LOW_NOISE, HIGH_NOISE = 7, 18
 #: ring radii (cells) of the pit test: a low cluster up to 16 cells across lies inside the largest ring
 PIT_RINGS = (1, 2, 4, 8, 16)
+#: lowest points kept per ELM cell (noise deeper than this many points in one 10 m cell hides the ground)
+ELM_KEEP = 8
 #: voxel keys: 21 bits per axis, biased so that coordinates a little below the origin stay positive
 _BIAS = 1 << 20
 
@@ -151,7 +155,7 @@ class NoiseRasters:
         self.dtm_grid = RasterGrid(lo, hi, self.ground_cfg.cell_for(density))
         self.elm_grid = RasterGrid(lo, hi, cfg.elm_cell)
         self.dtm_zmin = self.dtm_grid.empty()
-        self.elm_zmin = self.elm_grid.empty()
+        self.elm_low = np.full((self.elm_grid.nx, self.elm_grid.ny, ELM_KEEP), np.inf)  # ascending per cell
         self.dtm: Dtm | None = None
         self.elm_ref: np.ndarray | None = None
         self.pits = 0
@@ -160,7 +164,9 @@ class NoiseRasters:
         if "dtm" in self.cfg.methods:
             self.dtm_grid.add(self.dtm_zmin, x, y, z)
         if "elm" in self.cfg.methods:
-            self.elm_grid.add(self.elm_zmin, x, y, z)
+            g = self.elm_grid
+            _keep_lowest(self.elm_low, np.asarray(x, np.float64), np.asarray(y, np.float64),
+                         np.asarray(z, np.float64), g.x0, g.y0, g.cell)
 
     def finish(self) -> None:
         if "dtm" in self.cfg.methods:
@@ -170,7 +176,7 @@ class NoiseRasters:
             clean = np.where(pits, np.inf, self.dtm_zmin)
             self.dtm = build_dtm(clean, self.dtm_grid, self.ground_cfg)
         if "elm" in self.cfg.methods:
-            self.elm_ref = neighbour_minimum(self.elm_zmin)
+            self.elm_ref = elm_reference(self.elm_low, self.cfg.elm_threshold)
 
     def flags(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
         """ELM | DTM_LOW per point. (n,) uint8."""
@@ -185,6 +191,52 @@ class NoiseRasters:
             ground, slope = self.dtm.at(x, y)
             out[z < ground - (self.cfg.dtm_low + self.ground_cfg.scalar * slope)] |= DTM_LOW
         return out
+
+
+@njit(cache=True)
+def _keep_lowest(low, x, y, z, x0, y0, cell):  # pragma: no cover - compiled
+    """Insert each point's z into its cell's ascending buffer of the K lowest (points off the grid go to
+    its edge cells, as ``RasterGrid.add``)."""
+    nx, ny, k = low.shape
+    for p in range(len(x)):
+        i = min(max(int(math.floor((x[p] - x0) / cell)), 0), nx - 1)
+        j = min(max(int(math.floor((y[p] - y0) / cell)), 0), ny - 1)
+        v = z[p]
+        if v >= low[i, j, k - 1]:
+            continue
+        q = k - 1
+        while q > 0 and low[i, j, q - 1] > v:
+            low[i, j, q] = low[i, j, q - 1]
+            q -= 1
+        low[i, j, q] = v
+
+
+def elm_reference(low: np.ndarray, threshold: float, rounds: int = 16) -> np.ndarray:
+    """Per cell, the lowest good point of its 8 neighbours (inf where none), the ELM reference.
+
+    low : (nx, ny, K) ascending lowest z per cell (inf = none). A cell's lowest good point is its lowest
+    value not more than ``threshold`` below the neighbours' reference; repeated until no cell changes (at
+    most ``rounds`` times)."""
+    # start from a high guess (the middle of the buffer, or the highest value a sparse cell has): started
+    # from the lowest points, two neighbouring cells with noise would vouch for each other forever
+    finite = np.isfinite(low)
+    top = np.where(finite, low, -np.inf).max(axis=2)
+    good = np.where(finite[:, :, low.shape[2] // 2], low[:, :, low.shape[2] // 2], top)
+    good[~finite[:, :, 0]] = np.inf
+    full = finite[:, :, -1]
+    for _ in range(rounds):
+        ref = neighbour_minimum(good)
+        # the first value of each cell's buffer that passes the test; inf when the whole buffer fails
+        passes = low >= (ref - threshold)[:, :, None]
+        first = np.argmax(passes, axis=2)
+        new = np.take_along_axis(low, first[:, :, None], axis=2)[:, :, 0]
+        new[~passes.any(axis=2)] = np.inf
+        # a full buffer that is all noise may hide good points above it: no reference from that cell
+        new[full & ~passes.any(axis=2)] = np.inf
+        if np.array_equal(new, good):
+            break
+        good = new
+    return neighbour_minimum(good)
 
 
 def neighbour_minimum(zmin: np.ndarray) -> np.ndarray:
@@ -330,7 +382,7 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
                halo: float, cfg: NoiseConfig) -> np.ndarray:
     """DTM_HIGH for the first ``n_core`` points (core then halo): small floating components (module docstring).
 
-    bounds : the tile's core rectangle (x0, y0, x1, y1), or None for the whole cloud. A component with a
+    bounds : the tile's core rectangle (xmin, xmax, ymin, ymax; ``Tile.bounds``), or None for the whole cloud. A component with a
     point in the outer band of core + halo (two voxels wide) may go on outside and is never noise: one
     that is noise in the whole cloud is narrower than ``cluster_size`` and never reaches the band."""
     out = np.zeros(n_core, np.uint8)
@@ -351,7 +403,7 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
     small = (cnt <= cfg.cluster_points) & (xmax - xmin <= cfg.cluster_size) & (ymax - ymin <= cfg.cluster_size)
     if bounds is not None:
         band = 2 * cfg.cluster_voxel
-        x0, y0, x1, y1 = bounds
+        x0, x1, y0, y1 = bounds  # infinite on the cloud's outer sides: no band there
         edge = (x < x0 - halo + band) | (x > x1 + halo - band) | (y < y0 - halo + band) | (y > y1 + halo - band)
         touches = np.zeros(m, bool)
         touches[inv[edge]] = True

@@ -68,11 +68,12 @@ class FilterRun:
     tile_points: int = DEFAULT_TILE_POINTS
     force: bool = False
     tmp_dir: str | None = None
+    noise: NoiseConfig = field(default_factory=NoiseConfig)  # the methods (default: the paper's alone)
 
     def to_dict(self) -> dict:
         return {"action": self.action.value, "noise_class": self.noise_class, "rejected": self.rejected,
                 "density_dim": self.density_dim, "jobs": self.jobs, "tile_points": self.tile_points,
-                "force": self.force, "tmp_dir": self.tmp_dir}
+                "force": self.force, "tmp_dir": self.tmp_dir, "methods": list(self.noise.methods)}
 
     def noise_code(self) -> int | None:
         if self.noise_class == "auto":
@@ -111,6 +112,20 @@ class FilterReport:
     @property
     def rejected(self) -> int:
         return self.rejected_points
+
+    def summary(self) -> str:
+        """One line for the terminal: the counts per method and the paper's model."""
+        verb = "rejected" if self.run.get("action") == Action.remove.value else "noise"
+        line = f"{self.points_in} points, {verb} {self.rejected}"
+        by = [f"{n} {k}" for k, n in self.rejected_by.items() if k != "paper"]
+        if "paper" in self.methods:
+            sigma = self.config.get("sigma", 0.0)
+            by = [f"{self.rejected_isolated} isolated", f"{self.rejected_gaussian} outside mu+-{sigma:g} sigma"] + by
+        line += f" ({', '.join(by)})" if by else ""
+        if "paper" in self.methods and self.config:
+            line += (f"; r = {self.config['radius']:.3f} m, mu = {self.model.get('mu', float('nan')):.4f}, "
+                     f"sigma = {self.model.get('sigma', float('nan')):.4f}")
+        return line + f"; methods {','.join(self.methods)}"
 
     def stage_dict(self) -> dict:
         """The filter's own figures (a stage of ``fgcloud run``)."""
@@ -168,8 +183,8 @@ class FilterStage(Stage):
     name = "filter"
 
     def __init__(self, cfg: FilterConfig | None, run: FilterRun, *, radius_auto: bool = False,
-                 base_cfg: dict | None = None, noise: NoiseConfig | None = None) -> None:
-        noise = noise or NoiseConfig()
+                 base_cfg: dict | None = None) -> None:
+        noise = run.noise
         self.paper = "paper" in noise.methods
         if self.paper and cfg is None and not radius_auto:
             raise OptionError("filter: a radius or --radius auto is needed")
@@ -205,7 +220,7 @@ class FilterStage(Stage):
         if self.radius_auto:
             self.cfg = FilterConfig(radius=auto_radius(density), **self.base_cfg)
         self.rep.density_per_m2 = density
-        self.rep.config = self.cfg.to_dict() if self.cfg is not None else {}
+        self.rep.config = self.cfg.to_dict() if self.cfg is not None and self.paper else {}
         self.tiled = ctx.tiled
         if self.noise.rasters:
             t = time.perf_counter()
@@ -358,15 +373,14 @@ def run_filter(
     progress: Progress | None = None,
     report_path: str | None = None,
     merge: bool = False,
-    noise: NoiseConfig | None = None,
 ) -> FilterReport:
     """Filter ``clouds`` (one cloud) into ``output``; see the module docstring.
 
     With ``radius_auto`` the radius is derived from the cloud's surface density and ``base_cfg``
     gives the other FilterConfig fields. The report is written to ``report_path`` together with
-    the outputs. ``noise`` chooses the methods (default: the paper's Algorithm 1 alone).
+    the outputs. ``run.noise`` chooses the methods (default: the paper's Algorithm 1 alone).
     """
-    stage = FilterStage(cfg, run, radius_auto=radius_auto, base_cfg=base_cfg, noise=noise)
+    stage = FilterStage(cfg, run, radius_auto=radius_auto, base_cfg=base_cfg)
     options = PipelineOptions(tile_points=run.tile_points, force=run.force, tmp_dir=run.tmp_dir, report=report_path,
                               merge=merge)
 

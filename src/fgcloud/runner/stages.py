@@ -30,7 +30,7 @@ def codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
 
 def filter_config(p: dict):
     """(FilterConfig or None, FilterRun, radius_auto, base config) from ``filter``'s options."""
-    from fgcloud.filtering import Action, FilterConfig, FilterRun
+    from fgcloud.filtering import Action, FilterConfig, FilterRun, NoiseConfig, parse_methods
 
     check_ranges("filter", p)
     base = dict(min_neighbors=p["min_neighbors"], sigma=p["sigma"], k=p["k"], two_sided=not p["upper_only"],
@@ -48,7 +48,8 @@ def filter_config(p: dict):
         FilterConfig(**base)  # validate the other options before any reading
     run = FilterRun(action=Action(_v(p["action"])), noise_class=p["noise_class"], rejected=p["rejected"],
                     density_dim=p["density_dim"], jobs=p["jobs"], tile_points=p.get("tile_points", 500_000),
-                    force=p.get("force", False), tmp_dir=p.get("tmp_dir"))
+                    force=p.get("force", False), tmp_dir=p.get("tmp_dir"),
+                    noise=NoiseConfig(methods=parse_methods(p.get("method", "auto"))))
     run.noise_code()
     return cfg, run, auto, base
 

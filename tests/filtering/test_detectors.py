@@ -1,0 +1,181 @@
+"""The ALS noise detectors (elm, ivf, dtm): each finds injected noise of its kind on a real tile, each check
+can fail on a wrong formula, and the tiled pipeline equals the whole-cloud answer whatever the tile size."""
+
+from __future__ import annotations
+
+import laspy
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.errors import OptionError
+from fgcloud.filtering import Action, FilterRun, NoiseConfig, detect_array, parse_methods, run_filter
+from fgcloud.filtering import detectors as det
+from fgcloud.filtering.inject import KINDS, inject_noise
+from fgcloud.io import open_cloud
+from tests.conftest import SAMPLE
+
+CLEAN = (2, 3, 4, 5, 6)
+
+
+@pytest.fixture(scope="module")
+def tile():
+    """A real IGN tile (60,653 points, 24 pt/m2), shifted as the tiler shifts it, with its classes."""
+    las = laspy.read(SAMPLE)
+    xyz = np.stack([las.x, las.y, las.z], axis=1)
+    return xyz - np.floor(xyz.min(axis=0)), np.asarray(las.classification)
+
+
+def found(tile, method: str, kinds: tuple[str, ...], share: float = 0.0005, **kw):
+    xyz, cls = tile
+    inj = inject_noise(xyz, seed=1, share=share, kinds=kinds)
+    flags = detect_array(inj.xyz, NoiseConfig(methods=(method,), **kw))
+    noise = det.is_noise(flags)
+    n = len(xyz)
+    return noise[n:].mean(), noise[:n][np.isin(cls, CLEAN)].mean(), flags, inj
+
+
+def test_generator_is_deterministic_and_places_each_kind(tile):
+    xyz, _ = tile
+    a, b = inject_noise(xyz, seed=4), inject_noise(xyz, seed=4)
+    assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.kind, b.kind)
+    assert not np.array_equal(a.xyz, inject_noise(xyz, seed=5).xyz)
+    assert np.array_equal(a.xyz[: len(xyz)], xyz) and (a.kind[: len(xyz)] == -1).all()
+    counts = np.bincount(a.kind[len(xyz):], minlength=len(KINDS))
+    assert counts[0] == counts[1] == max(int(len(xyz) * 0.0005), 5)
+    assert 4 * 20 <= counts[2] <= 4 * 200 and 4 * 20 <= counts[3] <= 4 * 200
+    from fgcloud.ground.dtm import GroundConfig, dtm_of_points, occupied_density
+
+    dtm = dtm_of_points(xyz[:, 0], xyz[:, 1], xyz[:, 2], GroundConfig(), occupied_density(xyz[:, 0], xyz[:, 1]))
+    low = a.xyz[a.kind == 0]
+    depth = dtm.at(low[:, 0], low[:, 1])[0] - low[:, 2]
+    assert depth.min() >= 1.0 - 1e-9 and depth.max() <= 30.0 + 1e-9
+    assert (a.xyz[a.kind == 3][:, 2] > xyz[:, 2].max()).all()  # high clusters float over the top surface
+    with pytest.raises(ValueError, match="kind"):
+        inject_noise(xyz, kinds=("birds",))
+
+
+def test_elm_finds_low_points(tile):
+    """ELM compares with the neighbouring 10 m cells' lowest points, which lie up to a slope times 10 m
+    below a point's own ground: it finds the low points more than 2 m under."""
+    from fgcloud.ground.dtm import GroundConfig, dtm_of_points, occupied_density
+
+    xyz, _ = tile
+    _, clean, flags, inj = found(tile, "elm", ("low",), share=0.0002)
+    dtm = dtm_of_points(xyz[:, 0], xyz[:, 1], xyz[:, 2], GroundConfig(), occupied_density(xyz[:, 0], xyz[:, 1]))
+    low = inj.xyz[len(xyz):]
+    deep = dtm.at(low[:, 0], low[:, 1])[0] - low[:, 2] > 2.0
+    assert deep.sum() >= 8 and det.is_noise(flags[len(xyz):])[deep].mean() >= 0.9 and clean <= 0.005
+
+
+def test_ivf_finds_isolated_points(tile):
+    recall, clean, flags, inj = found(tile, "ivf", ("high",))
+    assert recall >= 0.95 and clean <= 0.005
+    high = flags[inj.kind == 1]
+    # most are above their block's other points (class 18); two injected points sharing a block split
+    assert ((high & det.BELOW) != 0).mean() < 0.4
+
+
+def test_dtm_finds_low_and_high_clusters(tile):
+    recall, clean, flags, inj = found(tile, "dtm", ("low", "cluster_low", "cluster_high"))
+    assert recall >= 0.95 and clean <= 0.005
+    assert ((flags[inj.kind == 2] & det.DTM_LOW) != 0).all()
+    assert ((flags[inj.kind == 3] & det.DTM_HIGH) != 0).all()
+
+
+def test_a_wrong_formula_is_caught(tile, monkeypatch):
+    """The checks above can fail: the pit test with its comparison flipped misses the low clusters, and an
+    ivf whose voxels forget z (columns, not voxels) misses the isolated high points."""
+    real_pits = det.pit_cells
+    monkeypatch.setattr(det, "pit_cells", lambda zmin, depth, cells: real_pits(-zmin, depth, cells))
+    recall, _, _, _ = found(tile, "dtm", ("cluster_low",))
+    assert recall < 0.95
+    monkeypatch.setattr(det, "pit_cells", real_pits)
+    real_keys = det.voxel_keys
+    monkeypatch.setattr(det, "voxel_keys", lambda x, y, z, size: real_keys(x, y, np.zeros_like(z), size))
+    recall, _, _, _ = found(tile, "ivf", ("high",))
+    assert recall < 0.95
+
+
+def write_cloud(path, xyz, template):
+    las = laspy.read(template)
+    header = laspy.LasHeader(point_format=las.header.point_format.id, version="1.4")
+    header.scales = las.header.scales
+    header.offsets = np.floor(xyz.min(axis=0))
+    out = laspy.LasData(header)
+    out.x, out.y, out.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    out.classification = np.ones(len(xyz), np.uint8)
+    out.write(path)
+
+
+@pytest.fixture(scope="module")
+def injected_file(tile, tmp_path_factory):
+    xyz, _ = tile
+    inj = inject_noise(xyz, seed=2)
+    path = tmp_path_factory.mktemp("inj") / "injected.laz"
+    write_cloud(path, inj.xyz, SAMPLE)
+    return path, inj
+
+
+@pytest.mark.parametrize("methods", ["elm,ivf,dtm", "paper,dtm"])
+def test_tiled_equals_whole_cloud_for_any_tile_size(injected_file, tmp_path, methods):
+    path, inj = injected_file
+    # narrower neighbourhoods than the defaults (halo 9 m, not 26) so that tiles of a few thousand points
+    # are allowed on a 60,000-point file; the invariance does not depend on the sizes
+    noise = NoiseConfig(methods=parse_methods(methods), ivf_res=2.0, cluster_voxel=1.0, cluster_size=6.0)
+    results = []
+    for tile_points in (6_007, 20_011, 1_000_000):
+        out = tmp_path / f"o{tile_points}.laz"
+        run = FilterRun(action=Action.classify, tile_points=tile_points, force=True, tmp_dir=str(tmp_path), noise=noise)
+        from fgcloud.filtering import FilterConfig
+
+        run_filter([open_cloud(path)], str(out), FilterConfig(radius=1.0), run)
+        results.append(np.asarray(laspy.read(out).classification))
+    assert np.array_equal(results[0], results[1]) and np.array_equal(results[0], results[2])
+    las = laspy.read(path)
+    xyz = np.stack([las.x, las.y, las.z], axis=1)
+    if "paper" not in methods:
+        want = det.is_noise(detect_array(xyz - np.floor(xyz.min(axis=0)), noise))
+        assert np.array_equal(results[0] != 1, want)
+    assert (results[0][(inj.kind >= 0) & (inj.kind <= 2)] != 1).mean() >= 0.95  # (high clusters: > 6 m here)
+    assert set(np.unique(results[0])) <= {1, 7, 18}
+
+
+def test_classify_is_the_cli_default(injected_file, tmp_path):
+    from fgcloud.cli.main import app
+
+    path, inj = injected_file
+    out = tmp_path / "cli.laz"
+    res = CliRunner().invoke(app, ["filter", str(path), "-o", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    las = laspy.read(out)
+    assert len(las.points) == len(inj.xyz)  # every point kept
+    cls = np.asarray(las.classification)
+    assert (cls[inj.kind == 0] == 7).mean() >= 0.95 and (cls[inj.kind == 3] == 18).mean() >= 0.95
+    res = CliRunner().invoke(app, ["filter", str(path), "-o", str(tmp_path / "r.laz"), "--action", "remove",
+                                   "--method", "dtm", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert len(laspy.read(tmp_path / "r.laz").points) < len(inj.xyz)
+    res = CliRunner().invoke(app, ["filter", str(path), "-o", str(tmp_path / "x.laz"), "--method", "elm,foo"])
+    assert res.exit_code != 0 and "foo" in res.output
+
+
+def test_methods_parse_and_validate():
+    assert parse_methods("dtm, elm,dtm") == ("elm", "dtm")
+    assert parse_methods("auto") == det.AUTO
+    with pytest.raises(OptionError, match="unknown method"):
+        parse_methods("lasnoise")
+    with pytest.raises(OptionError, match="at least one"):
+        parse_methods(" , ")
+    with pytest.raises(OptionError, match="ivf-res"):
+        NoiseConfig(methods=("ivf",), ivf_res=0)
+
+
+def test_ring_minimum_is_the_ring():
+    a = np.arange(49, dtype=float).reshape(7, 7)
+    got = det.ring_minimum(a, 2)
+    i, j = 3, 3
+    ring = [a[p, q] for p in range(7) for q in range(7) if max(abs(p - i), abs(q - j)) == 2]
+    assert got[i, j] == min(ring)
+    edge = det.ring_minimum(a, 2)[0, 0]  # clipped ring at a corner: its cells inside the raster
+    assert edge == min(a[p, q] for p in range(3) for q in range(3) if max(p, q) == 2)
