@@ -32,6 +32,8 @@ from fgcloud.runner.signals import native
 #: the raster's cells at most (40 MB per float32 raster; SMRF holds about six float64 ones): a cloud of
 #: more than 10 km2 at 1 m gets coarser cells (reported)
 MAX_CELLS = 10_000_000
+#: ``--cell`` at least this many mean point spacings (a quarter: 16 cells per point)
+MIN_CELL_SPACINGS = 0.25
 
 
 @dataclass(frozen=True)
@@ -62,8 +64,21 @@ class GroundConfig:
                 raise OptionError(f"--{name.replace('_', '-')} must be a number >= 0 (got {value})")
 
     def cell_for(self, density: float) -> float:
-        """The raster cell for a cloud of ``density`` points per m2: 1 m, or about 1.5 point spacings."""
+        """The raster cell for a cloud of ``density`` points per m2: 1 m, or about 1.5 point spacings.
+
+        A ``cell`` finer than ``MIN_CELL_SPACINGS`` point spacings is refused: such a raster is
+        nearly all empty cells (at most one in 16 holds a point), which the fill invents, and its
+        size and the opening's steps (``window / cell``) grow with the inverse square and inverse
+        of the cell (``--cell 1e-5`` on 14k points ran for minutes at 0.75 GB).
+        """
         if self.cell is not None:
+            if density > 0 and self.cell < MIN_CELL_SPACINGS / math.sqrt(density):
+                spacing = 1 / math.sqrt(density)
+                raise OptionError(
+                    f"--cell {self.cell:g}: finer than {MIN_CELL_SPACINGS:g} of the cloud's mean point spacing "
+                    f"({spacing:.3g} m at {density:.3g} points/m2), a DTM of empty cells: give --cell "
+                    f"{_ceil_sig(MIN_CELL_SPACINGS * spacing)} or more, or leave it out (1 m, coarser for sparse "
+                    "clouds)")
             return float(self.cell)
         if density <= 0:
             return 1.0
@@ -71,6 +86,12 @@ class GroundConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _ceil_sig(value: float) -> str:
+    """``value`` rounded up to two significant digits, as text (a bound a user can type)."""
+    step = 10 ** (math.floor(math.log10(value)) - 1)
+    return f"{math.ceil(value / step - 1e-9) * step:.3g}"
 
 
 @dataclass
@@ -246,7 +267,9 @@ def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, 
     objects = np.zeros(filled.shape, dtype=bool)
     last = filled
     erosion = filled
-    radius_max = max(1, int(round(cfg.window / cell)))
+    # beyond the raster's size the eroded surface is its minimum everywhere and the opening changes no
+    # more: the same objects, without a step per cell of a window wider than the cloud
+    radius_max = max(1, min(int(round(cfg.window / cell)), max(filled.shape)))
     for radius in range(1, radius_max + 1):
         erosion = ndimage.minimum_filter(erosion, size=3, mode="nearest")  # the eroded surface grows by 1 cell
         opening = ndimage.maximum_filter(erosion, size=2 * radius + 1, mode="nearest")
