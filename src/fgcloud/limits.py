@@ -86,7 +86,27 @@ RANGES: dict[str, dict[str, Range]] = {
         "retries": RETRIES,
     },
     "run": {"tile_points": TILE_POINTS, "retries": RETRIES},
+    # [train] of a training config (``training.trainer.TrainConfig``); the integers among them are INTEGERS
+    "train": {
+        "epochs": Range(1, 100_000),
+        "steps_per_epoch": Range(1, 10_000_000),
+        "crop_points": Range(16, 10_000_000, unit="points"),
+        "batch_crops": Range(1, 1024),
+        "lr": Range(0, 10, open_lo=True),
+        "lr_final": Range(0, 10),
+        "weight_decay": Range(0, 10),
+        "jitter": Range(0, 100, unit="metres"),
+        "swa_epochs": Range(0, 100_000),
+        "centres_power": Range(0, 10),
+        "progress_s": Range(0, 1_000_000, open_lo=True, unit="seconds"),
+        "val_every": Range(1, 100_000),
+        "seed": Range(0, 2**63 - 1),
+        "threads": Range(0, 1024),
+    },
 }
+#: options that take whole numbers (a TOML ``1e6`` is a float: refused there, as click refuses it)
+INTEGERS = frozenset({"epochs", "steps_per_epoch", "crop_points", "batch_crops", "swa_epochs", "val_every", "seed",
+                      "threads"})
 
 
 def option_name(name: str) -> str:

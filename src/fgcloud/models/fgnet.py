@@ -54,7 +54,7 @@ class FGNetConfig:
         from fgcloud.models.inputs import FEATURE_SETS
 
         if self.feature_set not in FEATURE_SETS:
-            raise ValueError(f"unknown feature set {self.feature_set!r} (known: {', '.join(FEATURE_SETS)})")
+            raise ValueError(f"feature_set {self.feature_set!r} is unknown (known: {', '.join(FEATURE_SETS)})")
         object.__setattr__(self, "in_features", len(FEATURE_SETS[self.feature_set]))
         # a config comes from a file (a checkpoint): sizes are bounded before anything is allocated
         for name, lo, hi in (("num_classes", 1, 255), ("stages", 2, 8), ("stem", 1, 1024), ("k", 2, 64),

@@ -155,7 +155,8 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     for file, source in cfg.sources.items():
         if source not in known:
             raise OptionError(f"{path}: {file}: unknown class source {source!r} (use {', '.join(known)})")
-    checked_class_map(cfg, f"{path}: ")
+    _check_model(cfg, path, len(checked_class_map(cfg, f"{path}: ").names))
+    _check_numbers(cfg, path)
     if cfg.centres not in ("point", "class"):
         raise OptionError(f"{path}: centres must be 'point' or 'class' (got {cfg.centres!r})")
     for name in ("single_return", "intensity_drop", "intensity_jitter"):
@@ -175,6 +176,37 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         raise OptionError(f"{path}: decimate must be in [0, 1] and decimate_min in (0, 1] "
                           f"(got {cfg.decimate}, {cfg.decimate_min})")
     return cfg
+
+
+def _check_model(cfg: TrainConfig, path: Path, num_classes: int) -> None:
+    """[model] builds a model: the name is registered, its fields exist and are in their ranges."""
+    from dataclasses import fields
+
+    from fgcloud.models.fgnet import MODELS, FGNetConfig
+
+    if cfg.model not in MODELS:
+        raise OptionError(f"{path}: [model] name = {cfg.model!r}: unknown; valid: {', '.join(sorted(MODELS))}")
+    known = {f.name for f in fields(FGNetConfig)} - {"in_features", "num_classes"}
+    for key in cfg.model_overrides:
+        if key not in known:
+            raise OptionError(f"{path}: [model] {key}: no such model field (fields: {', '.join(sorted(known))})")
+    try:
+        replace(MODELS[cfg.model].config, num_classes=num_classes, **cfg.model_overrides)
+    except (TypeError, ValueError) as exc:
+        raise OptionError(f"{path}: [model] {exc}") from None
+
+
+def _check_numbers(cfg: TrainConfig, path: Path) -> None:
+    """Every number of [train] in its range (``fgcloud.limits``), whole where it counts something."""
+    from fgcloud.limits import INTEGERS, RANGES, check_value
+
+    for name, valid in RANGES["train"].items():
+        value = getattr(cfg, name)
+        whole = isinstance(value, int) and not isinstance(value, bool)
+        if not (whole or (isinstance(value, float) and name not in INTEGERS)):
+            kind = "an integer" if name in INTEGERS else "a number"
+            raise OptionError(f"{path}: [train] {name} = {value!r}: {kind} is needed; valid: {valid.describe()}")
+        check_value(f"{path}: [train] {name} =", value, valid)
 
 
 @dataclass
