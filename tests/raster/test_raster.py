@@ -164,3 +164,20 @@ def test_report_and_errors(tmp_path):
         assert len(lines) == 1 and message in lines[0], res.stderr
     res = invoke("raster", src, shared("als/pdal/autzen_class.las"), "-o", tmp_path / "mix.tif")
     assert res.exit_code == 2 and "CRS" in res.stderr and not (tmp_path / "mix.tif").exists()
+
+
+def test_memory_is_the_rasters_not_the_points():
+    """698k points (~40 MB of records) through 50k-point chunks: the peak is a few chunks and the rasters."""
+    import tracemalloc
+
+    cloud = open_cloud(shared("als/ign/las_with_several_extra_byte_bloc.laz"))
+    record_bytes = cloud.point_count * cloud.header.point_format.size
+    raster_band([open_cloud(shared(IGN))], RasterConfig(kind="dsm"))  # numba compiles first (not the points' memory)
+    tracemalloc.start()
+    try:
+        band, grid, _ = raster_band([cloud], RasterConfig(kind="dsm"), chunk_points=50_000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    rasters = grid.ncols * grid.nrows * (8 + 2 + 8 + 4)  # top, class, count, the float32 band
+    assert peak < rasters + 10e6 < record_bytes, (peak, rasters, record_bytes)

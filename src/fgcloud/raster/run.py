@@ -200,9 +200,9 @@ def run_raster(clouds: list[PointCloud], output: str, cfg: RasterConfig, *, forc
     data = geotiff_bytes(band, grid, wkt, nodata, DESCRIPTIONS[cfg.kind])
     report.shape, report.pixel = [grid.nrows, grid.ncols], grid.pixel
     report.origin, report.crs = [grid.x0, grid.top], crs.name if crs is not None else None
+    if crs is None:  # said with the inputs' own warnings (the CLI prints them)
+        clouds[0].warnings.append(f"{clouds[0].name}: no CRS pyproj reads: the GeoTIFF has none either")
     report.warnings = [w for c in clouds for w in c.warnings]
-    if crs is None:
-        report.warnings.append(f"{clouds[0].name}: no CRS: the GeoTIFF has none either")
     report.timings["total"] = time.perf_counter() - t0
     with OutputSet(force) as outputs:
         outputs.add_bytes(output, data)
