@@ -260,7 +260,11 @@ class RecordStore:
 
 
 def _gb(size: float) -> str:
-    return f"{size / 1e9:.1f} GB" if size >= 1e8 else f"{size / 1e6:.1f} MB"
+    """A size in the unit that shows it (GB, MB, KB, bytes): a shortfall never reads as 0.00 GB."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
+        if size >= scale:
+            return f"{size / scale:.1f} {unit}"
+    return f"{int(size)} bytes"
 
 
 def _stamp(cloud: PointCloud) -> tuple | None:
@@ -422,7 +426,7 @@ class TiledCloud:
         need = (n + halo) * SPILL_DTYPE.itemsize
         free = shutil.disk_usage(self.workdir).free
         if need > free:
-            raise OptionError(f"{self.workdir}: tiling needs {need / 1e9:.2f} GB of spill here and {free / 1e9:.2f} GB "
+            raise OptionError(f"{self.workdir}: tiling needs {_gb(need)} of spill here and {_gb(free)} "
                               "are free: give --tmp-dir a folder on a larger disk")
 
     def intensity_scale(self) -> float:
