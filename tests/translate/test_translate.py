@@ -72,6 +72,7 @@ def test_a_geographic_target_needs_to_be_asked_for(tmp_path):
     lon, lat = pyproj.Transformer.from_crs(2154, 4326, always_xy=True).transform(a.x, a.y)
     assert np.abs(np.asarray(geo.x) - lon).max() <= geo.header.scales[0]
     assert np.abs(np.asarray(geo.y) - lat).max() <= geo.header.scales[1]
+    np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))  # heights stay metres
 
 
 def test_feet_become_metres_in_z_too(tmp_path):

@@ -73,14 +73,20 @@ def is_angular(crs) -> bool:
 
 
 def _metres_per_unit(crs, axis: int) -> float:
-    h = _horizontal(crs) if axis < 2 else (_vertical(crs) or _horizontal(crs))
-    if h.is_geographic and axis < 2:
-        return METRES_PER_DEGREE
-    info = h.axis_info
-    if axis == 2:
-        info = [a for a in info if a.direction in ("up", "down")] or info[-1:]
-        return float(info[0].unit_conversion_factor) if info else 1.0
-    return float(info[0].unit_conversion_factor) if info else 1.0
+    """Metres per unit of ``axis`` (0, 1: horizontal; 2: Z). Z is in the vertical axis' unit where the CRS has
+    one, else in the horizontal unit of a projected CRS (Autzen's feet, as io/crs.py reads it), else metres."""
+    h = _horizontal(crs)
+    if axis < 2:
+        if h.is_geographic:
+            return METRES_PER_DEGREE
+        return float(h.axis_info[0].unit_conversion_factor) if h.axis_info else 1.0
+    for part in (_vertical(crs), crs):
+        up = [a for a in (part.axis_info if part is not None else []) if a.direction in ("up", "down")]
+        if up:
+            return float(up[0].unit_conversion_factor)
+    if h.is_geographic or h.is_geocentric or not h.axis_info:
+        return 1.0
+    return float(h.axis_info[0].unit_conversion_factor)
 
 
 def with_vertical(target, source):
