@@ -97,8 +97,10 @@ def test_vector_kernel_is_bit_identical_to_the_scalar_kernel(k, r):
     data[:, 2] -= np.float32(20.0)  # negative z: the z keys must order them too
     n = 2500  # the rest is halo
     grid = gridsearch._grid(data, r)
-    vec = gridsearch._stats_kernel_vec(data, n, k, r, *grid)
-    ref = gridsearch._stats_kernel(data, n, k, r, *grid)
+    vec = np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n)
+    ref = np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n)
+    gridsearch._stats_kernel_vec(0, len(data), *vec, n, k, r, *grid)
+    gridsearch._stats_kernel(0, len(data), *ref, n, k, r, *grid)
     for a, b in zip(vec, ref, strict=True):
         assert np.array_equal(a, b)
     assert vec[0].max() == k

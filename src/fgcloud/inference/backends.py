@@ -28,11 +28,31 @@ MAX_ONNX_BYTES = 512 << 20
 
 
 def onnxruntime():
-    """The onnxruntime module, or a one-line error naming the extra that installs it."""
+    """The onnxruntime module, or a one-line error naming the extra that installs it.
+
+    Importing it writes its telemetry's session file ``.ses`` into the temporary folder, and leaves it there
+    (onnxruntime 1.32; no session option turns it off): the import runs with ``TMPDIR`` on a folder of its
+    own, removed after it.
+    """
+    if "onnxruntime" in sys.modules:
+        return sys.modules["onnxruntime"]
+    import os
+    import shutil
+    import tempfile
+
+    scratch = tempfile.mkdtemp(prefix="fgcloud-ort-")
+    saved = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = scratch
     try:
         import onnxruntime as ort
     except ImportError:
         raise OptionError("--backend onnx needs onnxruntime: pip install 'fgcloud[onnx]'") from None
+    finally:
+        if saved is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = saved
+        shutil.rmtree(scratch, ignore_errors=True)
     return ort
 
 
@@ -69,9 +89,14 @@ class OnnxNetwork:
     def logits(self, prepared) -> np.ndarray:
         """(N0, C) float32 logits of a prepared tile; a graph that fails or returns anything else is an error."""
         from fgcloud.models.export import flat_inputs
+        from fgcloud.runner.signals import interruptible
 
+        options = onnxruntime().RunOptions()
         try:
-            out = self.session.run(["logits"], flat_inputs(prepared, self.cfg.stages))[0]
+            # on its own thread, so that a stop signal is handled during a long run (a crafted Loop of 10^15
+            # iterations) and ends it through the terminate flag
+            out = interruptible(self.session.run, ["logits"], flat_inputs(prepared, self.cfg.stages), options,
+                                stop=lambda: setattr(options, "terminate", True))[0]
         except Exception as exc:
             message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise InputError(f"{self.source}: the graph failed on a tile of {prepared.n_points} points "

@@ -27,6 +27,7 @@ from fgcloud.errors import InputError
 from fgcloud.io.crs import CrsInfo, crs_info, crs_warnings
 from fgcloud.io.layout import Layout, layout_from_laspy, read_layout
 from fgcloud.io.ply import read_ply
+from fgcloud.runner.signals import Interrupted, stop_signal
 
 STDIO = "-"
 DEFAULT_CHUNK = 1_000_000
@@ -65,11 +66,13 @@ def reraise_as_input_error(name: str, what: str = "cannot read") -> Iterator[Non
     try:
         with native_stderr():
             yield
-    except (KeyboardInterrupt, SystemExit, GeneratorExit, InputError):
+    except (KeyboardInterrupt, SystemExit, GeneratorExit, InputError, Interrupted):
         raise
     except MemoryError:
         raise InputError(f"{name}: {what}: out of memory while decoding (corrupt header?)") from None
     except BaseException as exc:  # noqa: BLE001 - see docstring
+        if stop_signal() is not None:  # lazrs turned the interruption into its own error: it is the interruption
+            raise Interrupted(stop_signal()) from None
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{name}: {what}: {message}") from None
 
@@ -200,6 +203,13 @@ def _stdin_to_temp(tmp_dir: str | None = None):
         raise InputError("<stdin>: empty (no data on standard input)")
     if head != b"LASF" and head[:3] != b"ply":
         raise InputError(f"<stdin>: not a LAS, LAZ or PLY stream (starts with {head!r})")
+    if head == b"LASF":  # the fixed header, before a byte is copied (LASF and then zeros filled the disk)
+        from fgcloud.io.layout import HEADER_BYTES, check_stream_header
+
+        head += sys.stdin.buffer.read(HEADER_BYTES[0] - len(head))
+        if len(head) > 25 and head[24] == 1 and head[25] == 4:
+            head += sys.stdin.buffer.read(HEADER_BYTES[4] - len(head))
+        check_stream_header(head, "<stdin>")
     folder = WorkFolder(tmp_dir)
     path = folder.__enter__() / "stdin.las"
     try:

@@ -4,6 +4,14 @@ The exception carries the signal, so the CLI can exit 128 + signal number (130 f
 for SIGTERM) with one line. Some native code turns an exception raised inside it into its own
 error (numba's dispatcher into ``SystemError``, lazrs into ``LazrsError``); ``received`` remembers
 the signal so that whatever comes out of such a call is still reported as the interruption.
+
+Python runs a signal handler only on the main thread, between bytecodes: during one long compiled
+call it waits for the call to return. So long native work is cut in blocks: numba kernels run a
+block of rows per call, with ``checkpoint()`` between calls (a signal that came during the block
+stops the run there) and worker threads look at ``cancelled()`` before each block; a call that
+cannot be cut (onnxruntime's ``run``, fpsample) runs on a thread of its own while the main thread
+waits, handling signals (``interruptible``), and is told to stop (``RunOptions.terminate``) or
+abandoned.
 """
 
 from __future__ import annotations
@@ -26,6 +34,10 @@ _deferred: int | None = None
 _more_work = 0
 #: outputs committed inside ``more_work`` (what an interrupted catalog did write)
 files_committed = 0
+#: callables that tell native work on another thread to stop (``interruptible``'s ``stop``), run by the handler
+_stoppers: list = []
+#: seconds ``interruptible`` gives a call, after a stop signal, to return before it is abandoned
+GRACE_S = 2.0
 
 
 class Interrupted(BaseException):
@@ -47,7 +59,9 @@ def _handler(signum, frame) -> None:
         return
     received = signum
     if _depth:
-        _pending = signum  # raised when the native section returns
+        _pending = signum  # raised at the next checkpoint, or when the native section returns
+        for stop in list(_stoppers):
+            stop()
         return
     _raise(signum)
 
@@ -74,6 +88,61 @@ def native_section():
     if main and _depth == 0 and _pending is not None:
         signum, _pending = _pending, None
         _raise(signum)
+
+
+def cancelled() -> bool:
+    """True while a stop signal that came during a native section waits to be raised: long native work
+    on any thread looks at it between blocks and stops taking new ones."""
+    return _pending is not None
+
+
+def checkpoint() -> None:
+    """Between two blocks of native work on the main thread: raise a stop signal that came during the
+    last block (a no-op on other threads, whose caller raises it)."""
+    global _pending
+    if _pending is not None and threading.current_thread() is threading.main_thread():
+        signum, _pending = _pending, None
+        _raise(signum)
+
+
+def interruptible(fn, *args, stop=None, **kwargs):
+    """``fn(*args, **kwargs)`` for a native call that cannot be cut in blocks (onnxruntime's ``run``,
+    fpsample), on a thread of its own while the main thread waits and handles signals.
+
+    On a stop signal ``stop()`` (if given) is called from the handler, e.g. to set onnxruntime's
+    ``RunOptions.terminate``; the call then has ``GRACE_S`` seconds to return before the signal is
+    raised anyway and the call abandoned (its daemon thread ends with the process). Off the main
+    thread (which handles no signals) ``fn`` is just called.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return fn(*args, **kwargs)
+    result: dict = {}
+    done = threading.Event()
+
+    def target() -> None:
+        try:
+            result["value"] = fn(*args, **kwargs)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            result["error"] = exc
+        finally:
+            done.set()
+
+    with native_section():
+        if stop is not None:
+            _stoppers.append(stop)
+        try:
+            threading.Thread(target=target, name="fgcloud-native", daemon=True).start()
+            while not done.wait(0.05):
+                if _pending is not None:
+                    done.wait(GRACE_S)
+                    break
+            checkpoint()
+        finally:
+            if stop is not None:
+                _stoppers.remove(stop)
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
 
 
 def finishing() -> None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgcloud.errors import OptionError
+from fgcloud.spatial.distinct import distinct_rows
 from fgcloud.spatial.gridsearch import radius_count, search_coords
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -167,8 +168,24 @@ def fps_indices(xyz: np.ndarray, m: int, start: int = 0) -> np.ndarray:
         return np.arange(n)
     if m <= 0:
         return np.empty(0, dtype=np.int64)
+    pts = np.ascontiguousarray(xyz, dtype=np.float32)
+    first, inverse, count = distinct_rows(pts)
+    if len(first) <= m:
+        return _fps_of_few_positions(first, inverse, m, start)
     # the bucket tree needs 2**h <= n
     height = max(1, min(5 if n > 10_000 else 3, int(np.log2(n))))
-    idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(xyz, dtype=np.float32), m, h=height,
-                                              start_idx=start)
+    idx = fpsample.bucket_fps_kdline_sampling(pts, m, h=height, start_idx=start)
     return np.sort(np.asarray(idx, dtype=np.int64))
+
+
+def _fps_of_few_positions(first: np.ndarray, inverse: np.ndarray, m: int, start: int) -> np.ndarray:
+    """FPS where the points stand on at most ``m`` distinct positions: farthest-point sampling takes every
+    position once (each untaken one is farther than 0), then only points at distance 0 are left, all tied.
+    The tie goes to the lowest indices. fpsample's bucket tree cannot split a stack of identical points and
+    spends minutes on 10^6 of them."""
+    chosen = first.copy()
+    chosen[inverse[start]] = start
+    rest = np.ones(len(inverse), bool)
+    rest[chosen] = False
+    extra = np.flatnonzero(rest)[: m - len(chosen)]
+    return np.sort(np.concatenate([chosen, extra]))

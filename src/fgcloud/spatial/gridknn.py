@@ -9,7 +9,8 @@ each column only the z-slice that the current k-th distance allows (a binary sea
 when the k-th distance is no farther than the nearest column not yet scanned. Queries run in the
 grid's order, and each starts from a bound given by the previous one's k-th distance. Where the
 points see columns far fuller than planned (a dense patch in a large, mostly empty box), the grid is re-cut
-once for the patch, and where that grid would be too large the k-d tree answers instead.
+once for the patch, and where that grid would be too large the k-d tree answers instead (on the distinct points
+where exact duplicates are what crowds the columns: ``knn.knn``).
 
 For k <= 16 the k best are held in the vector buffer of ``_llvm.scan_insert`` keyed by
 (squared float32 distance, position in the grid's order); larger k take a scalar insertion keyed
@@ -78,7 +79,7 @@ def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if seen <= CROWDED * POINTS_PER_COLUMN:
             break
         if attempt == 1:
-            return knn(pts, pts, k)
+            return knn(pts, pts, k)  # exact duplicates go to its tree of the distinct points
         cell *= math.sqrt(POINTS_PER_COLUMN / seen)
     xs, ys, zs = (np.ascontiguousarray(pts[order, j]) for j in range(3))
     dist = np.empty((n, k), np.float32)

@@ -36,8 +36,9 @@ import threading
 import numpy as np
 from numba import njit, prange
 
-from fgcloud.runner.signals import native
+from fgcloud.runner.signals import checkpoint, native
 from fgcloud.spatial._llvm import LANES, bits_f32, f32_bits, scan_insert
+from fgcloud.spatial.distinct import distinct_rows
 
 _LOCK = threading.Lock()
 #: columns a grid may have per point before the cell is widened (bounds memory on sparse tiles)
@@ -181,24 +182,22 @@ def _window(cx, cy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny):
 
 
 @njit(cache=True)
-def _stats_setup(n, r, cell):  # pragma: no cover - compiled
-    """The four result arrays of a stats kernel, r^2 in float32 and the pruning margin."""
-    zeros = np.zeros(n, np.float64)
-    r2 = np.float32(r) * np.float32(r)
-    return np.zeros(n, np.int32), zeros, zeros.copy(), zeros.copy(), r2, 1e-6 * (cell + 1.0)
+def _stats_setup(r, cell):  # pragma: no cover - compiled
+    """r^2 in float32 and the pruning margin of a stats kernel."""
+    return np.float32(r) * np.float32(r), 1e-6 * (cell + 1.0)
 
 
 @njit(parallel=True, cache=True)
-def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
-    count, s1, s2, sz, r2, margin = _stats_setup(n, r, cell)
-    m = pts.shape[0]
-    n_chunks = (m + 1023) // 1024
+def _stats_kernel(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0,
+                  nx, ny):  # pragma: no cover
+    r2, margin = _stats_setup(r, cell)
+    n_chunks = (hi - lo + 1023) // 1024
     for ch in prange(n_chunks):
         bd = np.empty(k, np.float32)
         bz = np.empty(k, np.float32)
         prev_kth = -1.0  # k-th neighbour distance of the previous query, -1 when it had fewer than k
         px = py = pz = 0.0
-        for me in range(ch * 1024, min(m, (ch + 1) * 1024)):
+        for me in range(lo + ch * 1024, min(hi, lo + (ch + 1) * 1024)):
             i = order[me]
             if i >= n:
                 continue
@@ -216,10 +215,10 @@ def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey
             py = fy
             pz = fz
             for t in range(offx.shape[0]):
-                p, b, hi = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                 while p < b:
                     zp = zs[p]
-                    if np.float64(zp) > hi:
+                    if np.float64(zp) > zmax:
                         break
                     if p != me:
                         ex = xs[p] - qx
@@ -257,7 +256,87 @@ def _stats_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey
             s1[i] = a1
             s2[i] = a2
             sz[i] = az
-    return count, s1, s2, sz
+
+
+@njit(parallel=True, cache=True)
+def _stats_kernel_counted(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0,
+                          y0, nx, ny, mult):  # pragma: no cover
+    """``_stats_kernel`` on distinct points that stand for ``mult`` points each (``radius_stats`` on a
+    cloud of many exact duplicates): a candidate enters the k best as many times as it has copies, the
+    query's own point one time fewer. The same k values, so the same sums, as on the duplicated cloud."""
+    r2, margin = _stats_setup(r, cell)
+    n_chunks = (hi - lo + 1023) // 1024
+    for ch in prange(n_chunks):
+        bd = np.empty(k, np.float32)
+        bz = np.empty(k, np.float32)
+        for me in range(lo + ch * 1024, min(hi, lo + (ch + 1) * 1024)):
+            i = order[me]
+            if i >= n:
+                continue
+            qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
+            ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
+            iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+            cnt = 0
+            bound = np.float64(r2)
+            for t in range(offx.shape[0]):
+                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0,
+                                     nx, ny)
+                while p < b:
+                    zp = zs[p]
+                    if np.float64(zp) > zmax:
+                        break
+                    ex = xs[p] - qx
+                    ey = ys[p] - qy
+                    ez = zp - qz
+                    d2 = (ex * ex + ey * ey) + ez * ez
+                    copies = min(mult[order[p]] - (1 if p == me else 0), k)
+                    if d2 <= r2:
+                        for _ in range(copies):
+                            if cnt < k:
+                                q = cnt
+                                cnt += 1
+                            elif d2 < bd[k - 1] or (d2 == bd[k - 1] and zp < bz[k - 1]):
+                                q = k - 1
+                            else:
+                                break
+                            while q > 0 and (bd[q - 1] > d2 or (bd[q - 1] == d2 and bz[q - 1] > zp)):
+                                bd[q] = bd[q - 1]
+                                bz[q] = bz[q - 1]
+                                q -= 1
+                            bd[q] = d2
+                            bz[q] = zp
+                            if cnt == k:
+                                bound = np.float64(bd[k - 1])
+                    p += 1
+            a1 = 0.0
+            a2 = 0.0
+            az = 0.0
+            for q in range(cnt):
+                d = np.float64(np.float32(math.sqrt(bd[q])))
+                a1 += d
+                a2 += d * d
+                az += np.float64(bz[q])
+            count[i] = cnt
+            s1[i] = a1
+            s2[i] = a2
+            sz[i] = az
+
+
+@njit(cache=True)
+def _z_ties(start, zs):  # pragma: no cover - compiled
+    """Pairs of points of one column with the same z: the work a z-window cannot prune (exact duplicates,
+    a flat roof in very fine columns). Sum over runs of equal z of L * (L - 1)."""
+    total = 0
+    for c in range(start.shape[0] - 1):
+        p = start[c]
+        b = start[c + 1]
+        while p < b:
+            q = p + 1
+            while q < b and zs[q] == zs[p]:
+                q += 1
+            total += (q - p) * (q - p - 1)
+            p = q
+    return total
 
 
 #: adjacent column windows of a row closer than this many points are scanned as one range
@@ -270,7 +349,8 @@ _SEED_HALF = 16
 
 
 @njit(parallel=True, cache=True)
-def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
+def _stats_kernel_vec(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0,
+                      y0, nx, ny):  # pragma: no cover
     """``_stats_kernel`` for k <= LANES on a grid of cells >= r, with the vector buffer.
 
     Columns are visited row by row (dx = 0, -1, +1), each row's three columns (dy = -1, 0, +1)
@@ -279,19 +359,18 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
     previous query of the same column (queries run in storage order: by column, then by z), so
     it moves a step or two instead of a binary search.
     """
-    count, s1, s2, sz, r2, margin = _stats_setup(n, r, cell)
-    m = pts.shape[0]
+    r2, margin = _stats_setup(r, cell)
     sentinel = (np.uint64(f32_bits(r2)) + np.uint64(1)) << np.uint64(32)
-    n_chunks = (m + 1023) // 1024
+    n_chunks = (hi - lo + 1023) // 1024
     for ch in prange(n_chunks):
         keys = np.empty(LANES, np.uint64)
-        lo = np.full(9, -1, np.int64)
-        up = np.full(9, -1, np.int64)
+        wlo = np.full(9, -1, np.int64)
+        wup = np.full(9, -1, np.int64)
         gx = np.zeros(3)
         gy = np.zeros(3)
         last = -1
         ix = iy = 0
-        for me in range(ch * 1024, min(m, (ch + 1) * 1024)):
+        for me in range(lo + ch * 1024, min(hi, lo + (ch + 1) * 1024)):
             i = order[me]
             if i >= n:
                 continue
@@ -301,8 +380,8 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
                 iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
                 last = ix * ny + iy
                 for t in range(9):
-                    lo[t] = -1
-                    up[t] = -1
+                    wlo[t] = -1
+                    wup[t] = -1
             keys[:] = sentinel
             bound = np.float64(r2)
             c0 = ix * ny + iy
@@ -340,7 +419,7 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
                     zlo = fz - half
                     zhi = fz + half
                     t = row * 3 + dy
-                    p = lo[t]
+                    p = wlo[t]
                     if p < 0:
                         p = _lower(zs, a, b, zlo)
                     else:
@@ -348,13 +427,13 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
                             p -= 1
                         while p < b and np.float64(zs[p]) < zlo:
                             p += 1
-                    lo[t] = p
-                    e = max(up[t], p)
+                    wlo[t] = p
+                    e = max(wup[t], p)
                     while e > p and np.float64(zs[e - 1]) > zhi:
                         e -= 1
                     while e < b and np.float64(zs[e]) <= zhi:
                         e += 1
-                    up[t] = e
+                    wup[t] = e
                     if t == 1 and dense:  # the own column: what the first scan did not cover, unmerged
                         if first >= 0:
                             scan_insert(keys, xs, ys, zs, zkey, first, end, me, qx, qy, qz)
@@ -394,19 +473,16 @@ def _stats_kernel_vec(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, 
             s1[i] = a1
             s2[i] = a2
             sz[i] = az
-    return count, s1, s2, sz
 
 
 @njit(parallel=True, cache=True)
-def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx, ny):  # pragma: no cover
-    count = np.zeros(n, np.int32)
-    m = pts.shape[0]
-    r2 = np.float32(r) * np.float32(r)
-    margin = 1e-6 * (cell + 1.0)
+def _count_kernel(lo, hi, count, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey, x0, y0, nx,
+                  ny):  # pragma: no cover
+    r2, margin = _stats_setup(r, cell)
     bound = np.float64(r2)
-    n_chunks = (m + 1023) // 1024
+    n_chunks = (hi - lo + 1023) // 1024
     for ch in prange(n_chunks):
-        for me in range(ch * 1024, min(m, (ch + 1) * 1024)):
+        for me in range(lo + ch * 1024, min(hi, lo + (ch + 1) * 1024)):
             i = order[me]
             if i >= n:
                 continue
@@ -417,8 +493,8 @@ def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey
             for t in range(offx.shape[0]):
                 if cnt >= k:
                     break
-                p, b, hi = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
-                while p < b and np.float64(zs[p]) <= hi and cnt < k:
+                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                while p < b and np.float64(zs[p]) <= zmax and cnt < k:
                     if p != me:
                         ex = xs[p] - qx
                         ey = ys[p] - qy
@@ -427,7 +503,6 @@ def _count_kernel(pts, n, k, r, cell, offx, offy, order, start, xs, ys, zs, zkey
                             cnt += 1
                     p += 1
             count[i] = cnt
-    return count
 
 
 def _offsets(steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -496,6 +571,21 @@ def _columns(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     return xyz[:, 0], xyz[:, 1], xyz[:, 2]
 
+#: queries per kernel call: a stop signal waits for one block at most (``fgcloud.runner.signals.checkpoint``)
+BLOCK = 4096
+#: duplicate pairs per point above which the search runs on the distinct points, each counted with its copies:
+#: k exact duplicates at distance 0 leave nothing for the bound to prune, and a query would scan them all
+DUPLICATE_PAIRS_PER_POINT = 64
+
+
+def _blocks(kernel, m: int, *args) -> None:
+    """``kernel(lo, hi, *args)`` over storage positions [0, m) in blocks of ``BLOCK``, stoppable between them."""
+    for lo in range(0, m, BLOCK):
+        with _LOCK:
+            kernel(lo, min(m, lo + BLOCK), *args)
+        checkpoint()
+
+
 @native
 def radius_stats(data: np.ndarray, n: int, k: int, radius: float) -> tuple[np.ndarray, ...]:
     """Statistics of the up to ``k`` nearest neighbours within ``radius`` of ``data[:n]``.
@@ -505,16 +595,24 @@ def radius_stats(data: np.ndarray, n: int, k: int, radius: float) -> tuple[np.nd
 
     Returns ``(count int32, sum of distances, sum of squared distances, sum of neighbour z)``,
     each of shape (n,), the sums in float64 (distances are float32 square roots of float32 d2).
+    Exact duplicates cost nothing extra: where they are many, the distinct points are searched,
+    each standing for its copies (``_stats_kernel_counted``), with the same results.
     """
     data = np.ascontiguousarray(data, dtype=np.float32)
+    out = np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n)
     if n == 0 or len(data) == 0:
-        z = np.zeros(n, np.float64)
-        return np.zeros(n, np.int32), z, z.copy(), z.copy()
+        return out
     grid = _grid(data, radius)
+    distinct = _distinct_if_duplicated(data, n, grid)
+    if distinct is not None:
+        udata, mult, inverse, nq = distinct
+        part = np.zeros(nq, np.int32), np.zeros(nq), np.zeros(nq), np.zeros(nq)
+        _blocks(_stats_kernel_counted, len(udata), *part, nq, int(k), float(radius), *_grid(udata, radius), mult)
+        return tuple(column[inverse] for column in part)
     # the vector kernel needs the 3 x 3 window of a grid with cells >= radius
     kernel = _stats_kernel_vec if k <= LANES and len(grid[1]) == 9 else _stats_kernel
-    with _LOCK:
-        return kernel(data, n, int(k), float(radius), *grid)
+    _blocks(kernel, len(data), *out, n, int(k), float(radius), *grid)
+    return out
 
 
 @native
@@ -525,8 +623,31 @@ def radius_count(data: np.ndarray, k: int, radius: float, n: int | None = None) 
     """
     data = np.ascontiguousarray(data, dtype=np.float32)
     n = len(data) if n is None else n
+    count = np.zeros(n, np.int32)
     if n == 0 or len(data) == 0:
-        return np.zeros(n, np.int32)
-    grid = _grid(data, radius)
-    with _LOCK:
-        return _count_kernel(data, n, int(k), float(radius), *grid)
+        return count
+    _blocks(_count_kernel, len(data), count, n, int(k), float(radius), *_grid(data, radius))
+    return count
+
+
+def _distinct_if_duplicated(data: np.ndarray, n: int, grid):
+    """(distinct points, copies of each, distinct point of each query, distinct points holding a query) when
+    exact duplicates are many enough to cost more than their removal, else None.
+
+    Only looked for when the grid's columns hold many points of equal z (``_z_ties``, one pass); the distinct
+    points are ordered so that those holding a query come first (they are the kernel's queries)."""
+    m = len(data)
+    if _z_ties(grid[4], grid[7]) <= DUPLICATE_PAIRS_PER_POINT * m:
+        return None
+    first, inverse, mult = distinct_rows(data)
+    if int((mult * (mult - 1)).sum()) <= DUPLICATE_PAIRS_PER_POINT * m:
+        return None
+    holds = np.zeros(len(first), bool)
+    holds[inverse[:n]] = True
+    rank = np.empty(len(first), np.int64)
+    nq = int(holds.sum())
+    rank[holds] = np.arange(nq)
+    rank[~holds] = np.arange(nq, len(first))
+    where = np.empty(len(first), np.int64)
+    where[rank] = np.arange(len(first))
+    return (np.ascontiguousarray(data[first[where]]), np.ascontiguousarray(mult[where]), rank[inverse[:n]], nq)
