@@ -400,6 +400,40 @@ def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: i
         raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks of {chunk_size:,} points for {count:,} points")
 
 
+#: points a LAS stream on stdin may declare: more than any survey's file (10^12 points is 20 TB of records)
+MAX_STREAM_POINTS = 10**12
+
+
+def check_stream_header(head: bytes, name: str) -> None:
+    """The fixed header of a LAS stream (``head``: its first 227 bytes, 375 for LAS 1.4) checked before
+    the stream is copied to disk, so that ``LASF`` and then anything (zeros) is refused at once instead
+    of filling the disk. ``read_layout`` checks the same fields and the rest against the copy after it."""
+    if len(head) < HEADER_BYTES[0] or head[:4] != b"LASF":
+        raise InputError(f"{name}: not a LAS header: {len(head)} bytes, needs 227 starting with 'LASF'")
+    major, minor = head[24], head[25]
+    if major != 1 or minor > 4:
+        raise InputError(f"{name}: not a LAS header: version {major}.{minor} (1.0 to 1.4 are LAS)")
+    if len(head) < HEADER_BYTES[minor]:
+        raise InputError(f"{name}: not a LAS header: {len(head)} bytes, LAS 1.{minor} needs {HEADER_BYTES[minor]}")
+    (header_size,) = struct.unpack_from("<H", head, 94)
+    offset, n_vlrs = struct.unpack_from("<II", head, 96)
+    point_format, (record_length,) = head[104] & 0x3F, struct.unpack_from("<H", head, 105)
+    (count,) = struct.unpack_from("<I", head, 107)
+    if minor >= 4:
+        count = struct.unpack_from("<Q", head, 247)[0] or count
+    if header_size < HEADER_BYTES[minor]:
+        raise InputError(f"{name}: not a LAS header: header size {header_size} bytes (LAS 1.{minor} needs "
+                         f"{HEADER_BYTES[minor]})")
+    if offset < header_size + n_vlrs * VLR_HEADER_BYTES:
+        raise InputError(f"{name}: corrupt header: points start at byte {offset}, before the end of the header "
+                         f"({header_size} bytes) and its {n_vlrs} VLRs")
+    if point_format > 10 or record_length < RECORD_BYTES[point_format]:
+        raise InputError(f"{name}: corrupt header: point format {point_format} with records of {record_length} "
+                         "bytes (formats 0 to 10, each at least its standard size)")
+    if count > MAX_STREAM_POINTS:
+        raise InputError(f"{name}: corrupt header: declares {count:,} points (at most {MAX_STREAM_POINTS:,} are read)")
+
+
 def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
     """Read and validate the header, VLRs and EVLRs of ``path``; raise InputError on any inconsistency."""
     name = name or str(path)
