@@ -31,7 +31,7 @@ from fgcloud import __version__
 from fgcloud.convert.tables import NEVER_CLASSIFIED, DatasetTable
 from fgcloud.errors import InputError
 from fgcloud.io.laswriter import AddedDimension
-from fgcloud.io.layout import layout_from_laspy
+from fgcloud.io.layout import MAX_COORDINATE, layout_from_laspy
 from fgcloud.io.writer import OutputHeader, OutputSet
 
 _INT32 = 2**31 - 1
@@ -180,6 +180,19 @@ def choose_offsets(xyz: np.ndarray, scale: float) -> np.ndarray:
     return np.where(big, np.floor(lo / 1000.0) * 1000.0, 0.0)
 
 
+def check_storable(chunk: Chunk, offsets: np.ndarray, scale: float, name: str) -> None:
+    """Offsets a LAS file can carry and fgcloud reads back: every reader refuses a header whose scaled
+    integers reach past ``MAX_COORDINATE`` (x = 1e30 once made a LAZ no command would open)."""
+    if not np.isfinite(chunk.xyz).all():
+        return  # ``to_records`` names the NaN or infinite coordinate
+    reach = np.abs(offsets) + scale * 2**31
+    for axis in np.flatnonzero(~(reach <= MAX_COORDINATE)):
+        bad = int(np.argmax(np.abs(chunk.xyz[:, axis])))
+        raise InputError(f"{chunk.points_file or name}: {chunk.where(bad)}: {'xyz'[axis]} = {chunk.xyz[bad, axis]:g} "
+                         f"cannot be stored: LAS coordinates at scale {scale:g} reach at most about "
+                         f"{MAX_COORDINATE - scale * 2**31:.6g} from 0")
+
+
 def to_records(chunk: Chunk, schema: Schema, out: OutputHeader, codes: np.ndarray | None,
                name: str) -> laspy.ScaleAwarePointRecord:
     """The chunk as point records of ``out``'s format."""
@@ -233,7 +246,9 @@ def write_las(target: str | Path, schema: Schema, chunks: Iterable[Chunk], *, na
     first = next(iterator, None)
     if first is None or len(first.xyz) == 0:
         raise InputError(f"{name}: no points")
-    out = output_header(schema, choose_offsets(first.xyz, schema.scale), sources, created, notes)
+    offsets = choose_offsets(first.xyz, schema.scale)
+    check_storable(first, offsets, schema.scale, name)
+    out = output_header(schema, offsets, sources, created, notes)
     with OutputSet(force) as outputs:
         sink = outputs.open(target, out, "laz" if str(target).lower().endswith(".laz") else "las")
         for chunk in _chain(first, iterator):
