@@ -230,6 +230,7 @@ class SegmentStage(Stage):
         import torch
 
         predictor, tiled = self.predictor, ctx.tiled
+        self._check_codes(tiled.clouds, predictor.class_map)
         self.rep.device, self.rep.threads, self.rep.weights = predictor.device, torch.get_num_threads(), self.weights
         self.rep.backend = predictor.backend
         self.timings["ground"] = predictor.attach(tiled, ctx.progress)
@@ -242,6 +243,19 @@ class SegmentStage(Stage):
             t = time.perf_counter()
             compile_first_levels(predictor.model)
             self.timings["compile"] = time.perf_counter() - t  # lazy: the first tile pays the rest
+
+    def _check_codes(self, clouds, class_map) -> None:
+        """Before any inference: the classification field of point formats 0-5 holds 5 bits (0-31), so a
+        model writing IGN's 64/67 there would fail at the first write, after the whole network pass."""
+        wide = sorted({c for c in class_map.write_codes if c > 31})
+        if not wide or self.run_opts.write != "classification":
+            return
+        narrow = [c for c in clouds if c.header.point_format.id <= 5]
+        if narrow:
+            fmt = narrow[0].header.point_format.id
+            raise OptionError(f"{', '.join(c.name for c in narrow)}: point format {fmt} holds class codes 0-31 and "
+                              f"the model writes {', '.join(map(str, wide))} ({self.weights or 'its class map'}): "
+                              "use --write extra-dim (pred_class holds 0-255), or a point format 6-10 input")
 
     def halo(self) -> float | None:
         return self.run_opts.halo
