@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 from numba import njit, prange
@@ -182,6 +183,16 @@ def _window(cx, cy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny):
 
 
 @njit(cache=True)
+def _beyond(ox, oy, cell, margin, bound):  # pragma: no cover - compiled
+    """True when every column from offset (ox, oy) on (``_offsets`` sorts them by this gap) lies beyond
+    ``bound`` (squared) of any query of the centre column: the rest of a fine grid's window can be skipped."""
+    gx = max(abs(ox) - 1, 0)
+    gy = max(abs(oy) - 1, 0)
+    lower = math.sqrt(np.float64(gx * gx + gy * gy)) * cell * (1.0 - 1e-9) - 2.0 * margin
+    return lower > 0.0 and lower * lower > bound
+
+
+@njit(cache=True)
 def _stats_setup(r, cell):  # pragma: no cover - compiled
     """r^2 in float32 and the pruning margin of a stats kernel."""
     return np.float32(r) * np.float32(r), 1e-6 * (cell + 1.0)
@@ -215,6 +226,8 @@ def _stats_kernel(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, s
             py = fy
             pz = fz
             for t in range(offx.shape[0]):
+                if _beyond(offx[t], offy[t], cell, margin, bound):
+                    break
                 p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                 while p < b:
                     zp = zs[p]
@@ -279,6 +292,8 @@ def _stats_kernel_counted(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, 
             cnt = 0
             bound = np.float64(r2)
             for t in range(offx.shape[0]):
+                if _beyond(offx[t], offy[t], cell, margin, bound):
+                    break
                 p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0,
                                      nx, ny)
                 while p < b:
@@ -491,7 +506,7 @@ def _count_kernel(lo, hi, count, n, k, r, cell, offx, offy, order, start, xs, ys
             iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
             cnt = 0
             for t in range(offx.shape[0]):
-                if cnt >= k:
+                if cnt >= k or _beyond(offx[t], offy[t], cell, margin, bound):
                     break
                 p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                 while p < b and np.float64(zs[p]) <= zmax and cnt < k:
@@ -571,19 +586,38 @@ def _columns(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     return xyz[:, 0], xyz[:, 1], xyz[:, 2]
 
-#: queries per kernel call: a stop signal waits for one block at most (``fgcloud.runner.signals.checkpoint``)
-BLOCK = 4096
+#: queries per kernel call: from BLOCK_MIN, doubled while a call takes under half of BLOCK_S seconds and halved
+#: above it, so that a stop signal waits for about BLOCK_S at most (``fgcloud.runner.signals.checkpoint``) while a
+#: parallel kernel's launch (15 ms on a loaded machine) stays a small part of the work
+BLOCK_MIN = 4096
+BLOCK_MAX = 1 << 20
+BLOCK_S = 0.25
 #: duplicate pairs per point above which the search runs on the distinct points, each counted with its copies:
 #: k exact duplicates at distance 0 leave nothing for the bound to prune, and a query would scan them all
 DUPLICATE_PAIRS_PER_POINT = 64
+#: pairs of points of equal z per point in the columns of cells >= r above which a finer grid is searched,
+#: with ``FINE_POINTS_PER_COLUMN`` points per column, and at most ``MAX_STEPS`` columns across r
+TIED_PAIRS_PER_POINT = 256
+FINE_POINTS_PER_COLUMN = 16
+MAX_STEPS = 128
 
 
 def _blocks(kernel, m: int, *args) -> None:
-    """``kernel(lo, hi, *args)`` over storage positions [0, m) in blocks of ``BLOCK``, stoppable between them."""
-    for lo in range(0, m, BLOCK):
+    """``kernel(lo, hi, *args)`` over storage positions [0, m) in blocks (see BLOCK_S), stoppable between them.
+    The kernels are exact per query, so the blocks do not change a result."""
+    lo, size = 0, BLOCK_MIN
+    while lo < m:
+        hi = min(m, lo + size)
+        t = time.perf_counter()
         with _LOCK:
-            kernel(lo, min(m, lo + BLOCK), *args)
+            kernel(lo, hi, *args)
+        took = time.perf_counter() - t
         checkpoint()
+        lo = hi
+        if took < BLOCK_S / 2:
+            size = min(2 * size, BLOCK_MAX)
+        elif took > BLOCK_S:
+            size = max(size // 2, BLOCK_MIN)
 
 
 @native
@@ -602,13 +636,15 @@ def radius_stats(data: np.ndarray, n: int, k: int, radius: float) -> tuple[np.nd
     out = np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n)
     if n == 0 or len(data) == 0:
         return out
-    grid = _grid(data, radius)
-    distinct = _distinct_if_duplicated(data, n, grid)
+    grid, ties = _coarse_grid(data, radius)
+    distinct = _distinct_if_duplicated(data, n, ties)
     if distinct is not None:
         udata, mult, inverse, nq = distinct
         part = np.zeros(nq, np.int32), np.zeros(nq), np.zeros(nq), np.zeros(nq)
-        _blocks(_stats_kernel_counted, len(udata), *part, nq, int(k), float(radius), *_grid(udata, radius), mult)
+        _blocks(_stats_kernel_counted, len(udata), *part, nq, int(k), float(radius), *_search_grid(udata, radius),
+                mult)
         return tuple(column[inverse] for column in part)
+    grid = _finer(data, radius, grid, ties)
     # the vector kernel needs the 3 x 3 window of a grid with cells >= radius
     kernel = _stats_kernel_vec if k <= LANES and len(grid[1]) == 9 else _stats_kernel
     _blocks(kernel, len(data), *out, n, int(k), float(radius), *grid)
@@ -626,18 +662,44 @@ def radius_count(data: np.ndarray, k: int, radius: float, n: int | None = None) 
     count = np.zeros(n, np.int32)
     if n == 0 or len(data) == 0:
         return count
-    _blocks(_count_kernel, len(data), count, n, int(k), float(radius), *_grid(data, radius))
+    _blocks(_count_kernel, len(data), count, n, int(k), float(radius), *_search_grid(data, radius))
     return count
 
 
-def _distinct_if_duplicated(data: np.ndarray, n: int, grid):
+def _search_grid(data: np.ndarray, radius: float):
+    """The grid to search ``data`` on: ``_finer`` than the grid of cells >= r where that one's columns hold
+    many points of one z."""
+    return _finer(data, radius, *_coarse_grid(data, radius))
+
+
+def _coarse_grid(data: np.ndarray, radius: float):
+    """(the grid of cells >= r, pairs of points of equal z in its columns)."""
+    grid = _grid(data, radius)
+    return grid, _z_ties(grid[4], grid[7])
+
+
+def _finer(data: np.ndarray, radius: float, grid, ties: int):
+    """``grid``, or where its columns hold many points of one z (a flat roof scanned at 10^5 points per m2: the
+    z-window prunes nothing and every query scanned the whole column), a grid of cells sized for
+    ``FINE_POINTS_PER_COLUMN`` points, whose window stops at the first ring of columns beyond the current
+    bound (``_beyond``)."""
+    m = len(data)
+    if ties <= TIED_PAIRS_PER_POINT * m:
+        return grid
+    occupied = np.count_nonzero(np.diff(grid[4])) * grid[0] ** 2
+    fine = math.sqrt(occupied * FINE_POINTS_PER_COLUMN / m)
+    steps = min(int(float(radius) / fine) if fine > 0 else MAX_STEPS, MAX_STEPS)
+    return grid if steps <= 1 else _grid(data, radius, steps)
+
+
+def _distinct_if_duplicated(data: np.ndarray, n: int, ties: int):
     """(distinct points, copies of each, distinct point of each query, distinct points holding a query) when
     exact duplicates are many enough to cost more than their removal, else None.
 
-    Only looked for when the grid's columns hold many points of equal z (``_z_ties``, one pass); the distinct
-    points are ordered so that those holding a query come first (they are the kernel's queries)."""
+    Only looked for when the grid's columns hold many points of equal z (``ties``, from ``_z_ties``); the
+    distinct points are ordered so that those holding a query come first (they are the kernel's queries)."""
     m = len(data)
-    if _z_ties(grid[4], grid[7]) <= DUPLICATE_PAIRS_PER_POINT * m:
+    if ties <= DUPLICATE_PAIRS_PER_POINT * m:
         return None
     first, inverse, mult = distinct_rows(data)
     if int((mult * (mult - 1)).sum()) <= DUPLICATE_PAIRS_PER_POINT * m:
