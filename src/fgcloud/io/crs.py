@@ -36,6 +36,45 @@ class CrsInfo:
 UNKNOWN = CrsInfo(None, None, None, 1.0, 1.0, False, "none")
 
 
+def crs_line(crs) -> str:
+    """``crs`` (a pyproj CRS) as one line of ASCII WKT 2, for a text header (PLY's is ASCII).
+
+    UTM's WKT names its area of use in degrees ("Between 6°E and 12°E"): characters past ASCII are
+    written as Python escapes (``\\xb0``), and a backslash of the WKT as two, so ``crs_from_line``
+    gives back the same text exactly. A WKT without either is written as it is.
+    """
+    wkt = " ".join(crs.to_wkt().split())
+    return wkt.replace("\\", "\\\\").encode("ascii", "backslashreplace").decode("ascii")
+
+
+def crs_from_line(line: str):
+    """The pyproj CRS of a ``crs_line`` (or of plain one-line WKT), or None where pyproj cannot read it."""
+    try:
+        import pyproj
+
+        return pyproj.CRS.from_wkt(line.encode("ascii").decode("unicode_escape"))
+    except Exception:  # a comment is a claim: an unreadable one carries no CRS
+        return None
+
+
+def attach_crs(header: laspy.LasHeader, crs) -> None:
+    """Give ``header`` the CRS ``crs`` so that every later read finds it: GeoTIFF keys where laspy writes
+    them (LAS before 1.4, point formats 0-5) and can, else a WKT VLR. laspy's GeoTIFF keys need an EPSG
+    code: a CRS without one (Autzen's Lambert conformal conic) gets the WKT record its own LAS file had."""
+    try:
+        header.add_crs(crs)
+        return
+    except Exception:  # laspy: "Projected CRS without epsg is not supported"
+        pass
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    # WKT 1 as GDAL writes it where it can say the CRS: what LAS 1.0-1.3 readers of WKT records expect
+    # (translate.reproject.crs_vlrs makes the same choice)
+    header.vlrs.append(WktCoordinateSystemVlr(crs.to_wkt("WKT1_GDAL") or crs.to_wkt()))
+    if header.version.minor >= 4:
+        header.global_encoding.wkt = True
+
+
 def crs_info(header: laspy.LasHeader) -> CrsInfo:
     """Read the CRS from the header's VLRs (WKT or GeoTIFF keys) with pyproj."""
     try:

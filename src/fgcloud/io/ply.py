@@ -9,9 +9,10 @@ name is a LAS field's), so nothing is dropped or altered. Writing does the rever
 little-endian with one property per LAS dimension, plus comments that let a later read restore the
 exact LAS scale, offset and point format, the stored values of scaled extra dimensions (written as
 their true values, ``comment fgcloud scaled NAME TYPE SCALE OFFSET``), and the input's CRS
-(``comment fgcloud crs_wkt WKT``, one line, when the LAS header has one that pyproj reads): PLY has
-no CRS of its own, so this is fgcloud's convention, and a PLY read back becomes a LAS with that
-CRS's WKT VLR. The comments are claims: each is checked against the data before it is used.
+(``comment fgcloud crs_wkt WKT``, one ASCII line with escapes past ASCII, ``io.crs.crs_line``, when
+the LAS header has one that pyproj reads): PLY has no CRS of its own, so this is fgcloud's convention,
+and a PLY read back becomes a LAS with that CRS (GeoTIFF keys, or a WKT VLR for a CRS without an EPSG
+code: ``io.crs.attach_crs``). The comments are claims: each is checked against the data before it is used.
 
 Headers are parsed leniently: trailing spaces on header lines (PDAL's ``simple_text.ply``) are
 stripped before plyfile sees them. PLY files are read whole (binary ones through a memory map).
@@ -29,6 +30,7 @@ import numpy as np
 from laspy.point.dims import OLD_LASPY_NAMES  # names laspy maps onto its own fields: not free for extra dims
 
 from fgcloud.errors import InputError, OutputError
+from fgcloud.io.crs import attach_crs, crs_from_line, crs_line
 
 _LABEL_NAMES = ("classification", "class", "label", "scalar_classification", "scalar_label")
 _INTENSITY_NAMES = ("intensity", "scalar_intensity")
@@ -112,15 +114,15 @@ def _parse(path: Path, name: str):  # -> (plyfile.PlyData, [(element, count)])
 
 
 def _crs_wkt(header: laspy.LasHeader) -> str | None:
-    """The header's CRS as one line of WKT 2, or None when it has none pyproj reads."""
+    """The header's CRS as one ASCII line of WKT 2 (``io.crs.crs_line``), or None when it has none pyproj reads."""
     try:
         crs = header.parse_crs()
     except Exception:  # an unreadable CRS stays unreadable: nothing to carry
         return None
     if crs is None:
         return None
-    wkt = crs.to_wkt()
-    return " ".join(wkt.split()) if wkt and "\n" not in wkt and len(wkt) < 60_000 else None
+    wkt = crs_line(crs)
+    return wkt if wkt and len(wkt) < 60_000 else None
 
 
 def _comment_crs(comments: list[str]):
@@ -128,12 +130,7 @@ def _comment_crs(comments: list[str]):
     for c in comments:
         parts = c.split(maxsplit=2)
         if len(parts) == 3 and parts[0] == _COMMENT and parts[1] == "crs_wkt":
-            try:
-                import pyproj
-
-                return pyproj.CRS.from_wkt(parts[2])
-            except Exception:
-                return None
+            return crs_from_line(parts[2])
     return None
 
 
@@ -448,7 +445,7 @@ def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, lasp
     header.scales, header.offsets, stored = _grid(xyz, claims, name)
     crs = _comment_crs(ply.comments)
     if crs is not None:
-        header.add_crs(crs)
+        attach_crs(header, crs)  # GeoTIFF keys where they can say it, else WKT: a CRS without EPSG code too
 
     points = laspy.ScaleAwarePointRecord.zeros(len(vertex), header=header)
     points.X, points.Y, points.Z = stored[:, 0], stored[:, 1], stored[:, 2]
