@@ -86,6 +86,10 @@ RANGES: dict[str, dict[str, Range]] = {
         "retries": RETRIES,
     },
     "run": {"tile_points": TILE_POINTS, "retries": RETRIES},
+    "benchmark": {"repeat": Range(1, 1000, unit="runs"), "points": Range(1, 10**10, unit="points"),
+                  "threads": Range(0, 1024), "tile_points": TILE_POINTS},
+    "evaluate": {"tile_points": TILE_POINTS},
+    "preview": {"size": Range(16, 16384, unit="pixels")},
     # [train] of a training config (``training.trainer.TrainConfig``); the integers among them are INTEGERS
     "train": {
         "epochs": Range(1, 100_000),
@@ -132,5 +136,6 @@ def check_value(option: str, value, valid: Range) -> None:
 def check(command: str, params: dict) -> None:
     """Every numeric option of ``command`` in ``params`` (by parameter name) against its range."""
     for name, valid in RANGES.get(command, {}).items():
-        if name in params:
-            check_value(option_name(name), params[name], valid)
+        values = params.get(name)
+        for value in values if isinstance(values, (list, tuple)) else [values]:  # a repeatable option: each
+            check_value(option_name(name), value, valid)

@@ -64,6 +64,19 @@ def test_stage_values_out_of_range(tmp_path, args, option):
     one_line_error(res, option, shown(args[-1]))
 
 
+@pytest.mark.parametrize("args, option", [
+    (["benchmark", "--stage", "read", "--input", SRC, "--points", "1000", "--points", "-5"], "--points"),
+    (["benchmark", "--stage", "read", "--input", SRC, "--threads", "-3"], "--threads"),
+    (["benchmark", "--stage", "read", "--input", SRC, "--repeat", "0"], "--repeat"),
+    (["evaluate", SRC, "--tile-points", "0"], "--tile-points"),
+    (["preview", SRC, "-o", "p.png", "--size", "5"], "--size"),
+])
+def test_other_commands_values_out_of_range(tmp_path, monkeypatch, args, option):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(invoke(*args), option, args[-1], "valid:")
+    assert not (tmp_path / "p.png").exists()
+
+
 def test_run_options_out_of_range(tmp_path):
     res = invoke("run", SRC, "-o", tmp_path / "o.las", "--tile-points", "-5", "filter")
     one_line_error(res, "--tile-points", "-5")
@@ -108,10 +121,17 @@ def test_defaults_are_inside_their_ranges():
     import typer
 
     commands = typer.main.get_command(app).commands
+    from dataclasses import fields
+
+    from fgcloud.training.trainer import TrainConfig
+
     for command, ranges in RANGES.items():
         if command == "run":
             continue
-        params = {p.name: p.default for p in commands[command].params}
+        if command == "train":  # a training config's [train] table: TrainConfig's defaults
+            params = {f.name: f.default for f in fields(TrainConfig)}
+        else:
+            params = {p.name: p.default for p in commands[command].params}
         for name, valid in ranges.items():
             assert name in params, (command, name)
             check_value(name, params[name], valid)

@@ -761,7 +761,9 @@ def benchmark(
     fgcloud benchmark --stage filter --points 1000000   # beside Open3D
     """
     from fgcloud.bench.common import SAMPLE, default_inputs
+    from fgcloud.limits import check as check_ranges
 
+    check_ranges("benchmark", {"repeat": repeat, "points": points, "threads": threads, "tile_points": tile_points})
     if plot is not None and stage is not BenchStage.sample:
         raise OptionError(f"--plot {plot}: the plot is of the sampling sweep: give --stage sample")
     if stage not in (BenchStage.filter, BenchStage.sample):
@@ -949,8 +951,10 @@ def preview(
     fgcloud preview tiles/ -o mosaic.png --by height --size 4096
     fgcloud preview city.laz -o - --by intensity --bounds 652000,6862000,652500,6862500 > part.png
     """
+    from fgcloud.limits import check as check_ranges
     from fgcloud.preview import check_png_target
 
+    check_ranges("preview", {"size": size})
     check_png_target(output)
     crop = parse_crop(bounds, polygon)
     _write_preview(expand_inputs(inputs), output, _v(by), size, force, quiet, "preview", crop=crop, tmp_dir=tmp_dir)
@@ -1051,8 +1055,10 @@ def evaluate(
     from fgcloud.inference.backends import load_network
     from fgcloud.inference.predict import resolve_device
     from fgcloud.io import open_clouds
+    from fgcloud.limits import check as check_ranges
     from fgcloud.models.pretrained import resolve_weights
 
+    check_ranges("evaluate", {"tile_points": tile_points})
     crop = parse_crop(bounds, polygon)
     files = expand_inputs(files)  # folders and quoted globs, as every command takes them
     _check_plot(plot, files, force)
