@@ -92,7 +92,8 @@ def test_filter_refuses_existing_output_and_input(tmp_path):
 
 def test_filter_options_and_report(tmp_path):
     out, rej, rep = tmp_path / "o.las", tmp_path / "r.laz", tmp_path / "rep.json"
-    res = invoke("filter", FIXTURE, "-o", out, "--rejected", rej, "--radius", "1.5", "--min-neighbors", "1",
+    res = invoke("filter", FIXTURE, "-o", out, "--method", "paper", "--action", "remove", "--rejected", rej,
+                 "--radius", "1.5", "--min-neighbors", "1",
                  "--sigma", "2.5", "--k", "12", "--upper-only", "--report", rep, "-j", "2", "--tile-points", "5001",
                  "--density-dim", "n_r", "-q")
     assert res.exit_code == 0, res.output

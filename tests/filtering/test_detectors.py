@@ -92,7 +92,7 @@ def test_a_wrong_formula_is_caught(tile, monkeypatch):
     assert recall < 0.95
     monkeypatch.setattr(det, "pit_cells", real_pits)
     real_keys = det.voxel_keys
-    monkeypatch.setattr(det, "voxel_keys", lambda x, y, z, size: real_keys(x, y, np.zeros_like(z), size))
+    monkeypatch.setattr(det, "voxel_keys", lambda x, y, z, size, origin=None: real_keys(x, y, 0 * z, size, origin))
     recall, _, _, _ = found(tile, "ivf", ("high",))
     assert recall < 0.95
 
@@ -135,7 +135,8 @@ def test_tiled_equals_whole_cloud_for_any_tile_size(injected_file, tmp_path, met
     las = laspy.read(path)
     xyz = np.stack([las.x, las.y, las.z], axis=1)
     if "paper" not in methods:
-        want = det.is_noise(detect_array(xyz - np.floor(xyz.min(axis=0)), noise))
+        origin = np.floor(xyz.min(axis=0))
+        want = det.is_noise(detect_array(xyz - origin, noise, origin=origin))
         assert np.array_equal(results[0] != 1, want)
     assert (results[0][(inj.kind >= 0) & (inj.kind <= 2)] != 1).mean() >= 0.95  # (high clusters: > 6 m here)
     assert set(np.unique(results[0])) <= {1, 7, 18}

@@ -35,7 +35,9 @@ def grid_tiles() -> list[Path]:
 
 def test_per_file_outputs_get_context_from_their_neighbours(tmp_path):
     tiles = grid_tiles()
-    res = invoke("filter", "-q", f"{SHARED / GRID}/*.laz", "-o", tmp_path / "cat", "--report", tmp_path / "r.json")
+    paper = ("--method", "paper", "--action", "remove")  # the paper's border decisions, removed as before
+    res = invoke("filter", "-q", f"{SHARED / GRID}/*.laz", "-o", tmp_path / "cat", "--report", tmp_path / "r.json",
+                 *paper)
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["strips"]["files"] == 6 and report["strips"]["points"] > 0
@@ -43,7 +45,7 @@ def test_per_file_outputs_get_context_from_their_neighbours(tmp_path):
     # a file alone (no neighbours) keeps points at its border that its neighbours show to be noise, or
     # loses points that have neighbours across the border: the context changes the border decisions
     alone = tmp_path / "alone.laz"
-    assert invoke("filter", "-q", tiles[2], "-o", alone).exit_code == 0
+    assert invoke("filter", "-q", tiles[2], "-o", alone, *paper).exit_code == 0
     with_ctx = read_raw(tmp_path / "cat" / tiles[2].name)
     assert not np.array_equal(read_raw(alone).records, with_ctx.records)
     # every output keeps exactly its own input's points (no context point written into it)

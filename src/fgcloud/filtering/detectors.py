@@ -53,14 +53,22 @@ from fgcloud.ground.dtm import Dtm, GroundConfig, RasterGrid, build_dtm
 #: per-point flags, one bit per detector (a uint8 column)
 PAPER, ELM, IVF, DTM_LOW, DTM_HIGH, BELOW = 1, 2, 4, 8, 16, 32
 METHODS = ("paper", "elm", "ivf", "dtm")
-#: ``--method auto``: the combination with the best score under the rule in docs/filter.md
-#: ("How auto was chosen"), fixed before it was scored; benchmarks/filter_methods.py re-scores it.
-AUTO = ("elm", "dtm")
+#: ``--method auto``: the combination with the best score under the rule in docs/filter.md ("How auto was
+#: chosen", fixed before it was scored): ``dtm`` (score 0.515; elm,dtm 0.516 ties within 0.005 and loses on
+#: fewer methods). ``python benchmarks/filter_methods.py`` re-scores every combination.
+AUTO = ("dtm",)
 LOW_NOISE, HIGH_NOISE = 7, 18
 #: ring radii (cells) of the pit test: a low cluster up to 16 cells across lies inside the largest ring
 PIT_RINGS = (1, 2, 4, 8, 16)
+#: the rings are run again while they find more pits: a deep cluster found by the wide ring of one pass
+#: hides a shallower one next to it from that pass's narrower rings
+PIT_PASSES = 3
 #: lowest points kept per ELM cell (noise deeper than this many points in one 10 m cell hides the ground)
 ELM_KEEP = 8
+#: cell and voxel indices are floor(v / size + EPS): a point exactly on a border (common: coordinates on a
+#: 1 cm grid, borders on whole metres) falls on the same side whichever origin its block coordinates have
+#: (a catalog's file alone and the merged files differ by one rounding)
+EPS = 1e-7
 #: voxel keys: 21 bits per axis, biased so that coordinates a little below the origin stay positive
 _BIAS = 1 << 20
 
@@ -135,6 +143,16 @@ class NoiseConfig:
             h = max(h, self.cluster_size + 3 * self.cluster_voxel)
         return h
 
+    def raster_reach(self, density: float) -> float:
+        """How far a neighbouring file's points reach into this file's raster verdicts (a catalog's context):
+        ELM's neighbouring cell; for ``dtm`` the widest pit ring plus SMRF's window (``fgcloud ground``'s
+        context is the window alone). The empty-cell fill is global, so this bounds, not proves, the reach."""
+        reach = 2 * self.elm_cell if "elm" in self.methods else 0.0
+        if "dtm" in self.methods:
+            g = GroundConfig()
+            reach = max(reach, g.window + PIT_RINGS[-1] * g.cell_for(density))
+        return reach
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["methods"] = list(self.methods)
@@ -148,12 +166,14 @@ class NoiseRasters:
     x0, y0 : the raster origin (metres, the cloud's block coordinates); ``extent`` its far corner.
     """
 
-    def __init__(self, x0: float, y0: float, x1: float, y1: float, density: float, cfg: NoiseConfig) -> None:
+    def __init__(self, x0: float, y0: float, x1: float, y1: float, density: float, cfg: NoiseConfig,
+                 origin: np.ndarray | None = None) -> None:
         self.cfg = cfg
         self.ground_cfg = GroundConfig()
         lo, hi = np.array([x0, y0]), np.array([x1, y1])
-        self.dtm_grid = RasterGrid(lo, hi, self.ground_cfg.cell_for(density))
-        self.elm_grid = RasterGrid(lo, hi, cfg.elm_cell)
+        origin = np.zeros(2) if origin is None else np.asarray(origin[:2], np.float64)
+        self.dtm_grid = aligned_grid(lo, hi, self.ground_cfg.cell_for(density), origin)
+        self.elm_grid = aligned_grid(lo, hi, cfg.elm_cell, origin)
         self.dtm_zmin = self.dtm_grid.empty()
         self.elm_low = np.full((self.elm_grid.nx, self.elm_grid.ny, ELM_KEEP), np.inf)  # ascending per cell
         self.dtm: Dtm | None = None
@@ -161,12 +181,13 @@ class NoiseRasters:
         self.pits = 0
 
     def add(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> None:
+        x, y, z = (np.asarray(a, np.float64) for a in (x, y, z))
         if "dtm" in self.cfg.methods:
-            self.dtm_grid.add(self.dtm_zmin, x, y, z)
+            i, j = cells(self.dtm_grid, x, y)
+            np.minimum.at(self.dtm_zmin, (i, j), z.astype(np.float32))
         if "elm" in self.cfg.methods:
-            g = self.elm_grid
-            _keep_lowest(self.elm_low, np.asarray(x, np.float64), np.asarray(y, np.float64),
-                         np.asarray(z, np.float64), g.x0, g.y0, g.cell)
+            i, j = cells(self.elm_grid, x, y)
+            _keep_lowest(self.elm_low, i, j, z)
 
     def finish(self) -> None:
         if "dtm" in self.cfg.methods:
@@ -183,9 +204,7 @@ class NoiseRasters:
         out = np.zeros(len(x), np.uint8)
         z = np.asarray(z, np.float64)
         if self.elm_ref is not None:
-            g = self.elm_grid
-            i = np.clip(np.floor((np.asarray(x) - g.x0) / g.cell).astype(np.int64), 0, g.nx - 1)
-            j = np.clip(np.floor((np.asarray(y) - g.y0) / g.cell).astype(np.int64), 0, g.ny - 1)
+            i, j = cells(self.elm_grid, x, y)
             out[z < self.elm_ref[i, j] - self.cfg.elm_threshold] |= ELM
         if self.dtm is not None:
             ground, slope = self.dtm.at(x, y)
@@ -193,14 +212,35 @@ class NoiseRasters:
         return out
 
 
+def aligned_grid(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray) -> RasterGrid:
+    """A ``RasterGrid`` over [lo, hi] (block coordinates) whose cell borders sit on multiples of the cell in
+    map coordinates (block + ``origin``), so that a catalog's file alone and the merged files share cells.
+    ``shift`` (origin mod cell) and ``i0, j0`` (the first cell's index) are kept for ``cells``."""
+    grid = RasterGrid(lo, hi, cell)  # the cell may grow on a huge extent (MAX_CELLS)
+    c = grid.cell
+    grid.shift = np.mod(origin, c)
+    grid.i0 = int(np.floor((lo[0] + grid.shift[0]) / c + EPS))
+    grid.j0 = int(np.floor((lo[1] + grid.shift[1]) / c + EPS))
+    grid.x0 = grid.i0 * c - float(grid.shift[0])
+    grid.y0 = grid.j0 * c - float(grid.shift[1])
+    grid.nx = int(np.floor((hi[0] + grid.shift[0]) / c + EPS)) - grid.i0 + 1
+    grid.ny = int(np.floor((hi[1] + grid.shift[1]) / c + EPS)) - grid.j0 + 1
+    return grid
+
+
+def cells(grid: RasterGrid, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cell (i, j) of each point of an ``aligned_grid``; points off the grid go to its edge cells."""
+    i = np.floor((np.asarray(x, np.float64) + grid.shift[0]) / grid.cell + EPS).astype(np.int64) - grid.i0
+    j = np.floor((np.asarray(y, np.float64) + grid.shift[1]) / grid.cell + EPS).astype(np.int64) - grid.j0
+    return np.clip(i, 0, grid.nx - 1), np.clip(j, 0, grid.ny - 1)
+
+
 @njit(cache=True)
-def _keep_lowest(low, x, y, z, x0, y0, cell):  # pragma: no cover - compiled
-    """Insert each point's z into its cell's ascending buffer of the K lowest (points off the grid go to
-    its edge cells, as ``RasterGrid.add``)."""
-    nx, ny, k = low.shape
-    for p in range(len(x)):
-        i = min(max(int(math.floor((x[p] - x0) / cell)), 0), nx - 1)
-        j = min(max(int(math.floor((y[p] - y0) / cell)), 0), ny - 1)
+def _keep_lowest(low, ci, cj, z):  # pragma: no cover - compiled
+    """Insert each point's z into its cell's (ci, cj) ascending buffer of the K lowest."""
+    k = low.shape[2]
+    for p in range(len(z)):
+        i, j = ci[p], cj[p]
         v = z[p]
         if v >= low[i, j, k - 1]:
             continue
@@ -280,11 +320,15 @@ def pit_cells(zmin: np.ndarray, depth: float, max_cells: float) -> np.ndarray:
 
     a = np.where(np.isfinite(zmin), zmin, np.inf).astype(np.float64)
     low = np.zeros(a.shape, bool)
-    for r in PIT_RINGS:  # small rings first; their pits leave the surface before the wider rings look
-        if r >= max(a.shape):
+    for _ in range(PIT_PASSES):
+        before = int(low.sum())
+        for r in PIT_RINGS:  # small rings first; their pits leave the surface before the wider rings look
+            if r >= max(a.shape):
+                break
+            ring = ring_minimum(np.where(low, np.inf, a), r)
+            low |= np.isfinite(a) & np.isfinite(ring) & (a < ring - depth)
+        if int(low.sum()) == before:
             break
-        ring = ring_minimum(np.where(low, np.inf, a), r)
-        low |= np.isfinite(a) & np.isfinite(ring) & (a < ring - depth)
     if not low.any():
         return low
     labels, n = ndimage.label(low, structure=np.ones((3, 3), bool))
@@ -295,12 +339,16 @@ def pit_cells(zmin: np.ndarray, depth: float, max_cells: float) -> np.ndarray:
 
 
 # -- tile detectors ----------------------------------------------------------------------------
-def voxel_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: float) -> np.ndarray:
-    """int64 keys of the voxels of ``size`` metres holding the points (grid at the cloud origin)."""
-    i = np.floor(np.asarray(x, np.float64) / size).astype(np.int64) + _BIAS
-    j = np.floor(np.asarray(y, np.float64) / size).astype(np.int64) + _BIAS
-    k = np.floor(np.asarray(z, np.float64) / size).astype(np.int64) + _BIAS
-    return (i << 42) | (j << 21) | k
+def voxel_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: float, origin=None) -> np.ndarray:
+    """int64 keys of the voxels of ``size`` metres holding the points (block coordinates; ``origin``: the
+    cloud origin, so that voxel borders sit on multiples of ``size`` in map coordinates: a catalog's file
+    alone and the merged files then share voxels, the keys differing by a constant)."""
+    shift = np.zeros(3) if origin is None else np.mod(np.asarray(origin, np.float64), size)
+    out = np.zeros(len(x), np.int64)
+    for axis, (v, bits) in enumerate(((x, 42), (y, 21), (z, 0))):
+        idx = np.floor((np.asarray(v, np.float64) + shift[axis]) / size + EPS).astype(np.int64) + _BIAS
+        out |= idx << bits
+    return out
 
 
 def _offsets(forward: bool) -> np.ndarray:
@@ -313,11 +361,11 @@ def _offsets(forward: bool) -> np.ndarray:
     return out[out > 0] if forward else out
 
 
-def ivf_flags(x, y, z, n_core: int, cfg: NoiseConfig) -> np.ndarray:
+def ivf_flags(x, y, z, n_core: int, cfg: NoiseConfig, origin=None) -> np.ndarray:
     """IVF (| BELOW) for the first ``n_core`` of the points (core then halo). (n_core,) uint8.
 
     A point is noise when its 3 x 3 x 3 voxel block holds at most ``ivf_n`` points besides itself."""
-    keys = voxel_keys(x, y, z, cfg.ivf_res)
+    keys = voxel_keys(x, y, z, cfg.ivf_res, origin)
     u, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
     zsum = np.bincount(inv, weights=np.asarray(z, np.float64), minlength=len(u))
     block = np.zeros(len(u), np.int64)
@@ -366,9 +414,9 @@ def _roots(parent):  # pragma: no cover - compiled
     return out
 
 
-def components(x, y, z, size: float) -> np.ndarray:
+def components(x, y, z, size: float, origin=None) -> np.ndarray:
     """Component label of each point: points in 26-adjacent voxels of ``size`` metres are connected. (n,) int64."""
-    keys = voxel_keys(x, y, z, size)
+    keys = voxel_keys(x, y, z, size, origin)
     u, inv = np.unique(keys, return_inverse=True)
     parent = np.arange(len(u), dtype=np.int64)
     for off in _offsets(True):
@@ -379,7 +427,7 @@ def components(x, y, z, size: float) -> np.ndarray:
 
 
 def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float, float] | None,
-               halo: float, cfg: NoiseConfig) -> np.ndarray:
+               halo: float, cfg: NoiseConfig, origin=None) -> np.ndarray:
     """DTM_HIGH for the first ``n_core`` points (core then halo): small floating components (module docstring).
 
     bounds : the tile's core rectangle (xmin, xmax, ymin, ymax; ``Tile.bounds``), or None for the whole cloud. A component with a
@@ -389,7 +437,7 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
     if len(x) == 0 or n_core == 0:
         return out
     x, y, z = (np.asarray(a, np.float64) for a in (x, y, z))
-    lab = components(x, y, z, cfg.cluster_voxel)
+    lab = components(x, y, z, cfg.cluster_voxel, origin)
     u, inv, cnt = np.unique(lab, return_inverse=True, return_counts=True)
     m = len(u)
     xmin = np.full(m, np.inf)
@@ -424,13 +472,15 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
     return out
 
 
-def tile_flags(x, y, z, n_core: int, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig) -> np.ndarray:
-    """IVF | DTM_HIGH | BELOW for the core points of one tile (or of a whole cloud). (n_core,) uint8."""
+def tile_flags(x, y, z, n_core: int, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig,
+               origin=None) -> np.ndarray:
+    """IVF | DTM_HIGH | BELOW for the core points of one tile (or of a whole cloud). (n_core,) uint8.
+    origin : the cloud origin (map coordinates of block (0, 0, 0)), for voxels aligned across files."""
     out = np.zeros(n_core, np.uint8)
     if "ivf" in cfg.methods:
-        out |= ivf_flags(x, y, z, n_core, cfg)
+        out |= ivf_flags(x, y, z, n_core, cfg, origin)
     if "dtm" in cfg.methods and dtm is not None:
-        out |= high_flags(x, y, z, n_core, dtm, bounds, halo, cfg)
+        out |= high_flags(x, y, z, n_core, dtm, bounds, halo, cfg, origin)
     return out
 
 
@@ -452,10 +502,12 @@ def is_noise(flags: np.ndarray) -> np.ndarray:
     return (flags & (PAPER | ELM | IVF | DTM_LOW | DTM_HIGH)) != 0
 
 
-def detect_array(xyz: np.ndarray, cfg: NoiseConfig, density: float | None = None) -> np.ndarray:
+def detect_array(xyz: np.ndarray, cfg: NoiseConfig, density: float | None = None,
+                 origin: np.ndarray | None = None) -> np.ndarray:
     """Whole-cloud reference of the raster and tile detectors (not ``paper``) on one array.
 
     xyz : (n, 3) float64 metres, shifted by the cloud origin as the tiler does (``floor`` of the minimum).
+    origin : (3,) that origin in map coordinates (cells and voxels sit on its multiples); default zeros.
     Returns the flags, (n,) uint8. The raster origin is the tiler's histogram grid (``Grid.covering``)."""
     from fgcloud.ground.dtm import occupied_density
     from fgcloud.tiling.plan import Grid
@@ -472,11 +524,11 @@ def detect_array(xyz: np.ndarray, cfg: NoiseConfig, density: float | None = None
     if cfg.rasters:
         grid = Grid.covering(np.array([x.min(), y.min()]), np.array([x.max(), y.max()]))
         rasters = NoiseRasters(grid.x0, grid.y0, grid.x0 + grid.nx * grid.cell, grid.y0 + grid.ny * grid.cell,
-                               density, cfg)
+                               density, cfg, origin)
         rasters.add(x, y, z)
         rasters.finish()
         out |= rasters.flags(x, y, z)
         dtm = rasters.dtm
     if cfg.tiles:
-        out |= tile_flags(x, y, z, n, dtm, None, 0.0, cfg)
+        out |= tile_flags(x, y, z, n, dtm, None, 0.0, cfg, origin)
     return out

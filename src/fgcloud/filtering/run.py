@@ -162,7 +162,8 @@ def filter_tile(tile: Tile, cfg: FilterConfig) -> tuple[np.ndarray, np.ndarray, 
     return core["index"], st.count, st.mean_distance, st.sum_sq, st.dz
 
 
-def detect_tile(tile: Tile, cfg: FilterConfig | None, noise: NoiseConfig, dtm, halo: float) -> tuple:
+def detect_tile(tile: Tile, cfg: FilterConfig | None, noise: NoiseConfig, dtm, halo: float,
+                origin: np.ndarray) -> tuple:
     """Pass-1 job with other methods: (index, count, mean, sum of squares, dz, flags) of the core points
     (the paper's four are None without ``paper``)."""
     core, halo_pts = tile.load()
@@ -171,7 +172,7 @@ def detect_tile(tile: Tile, cfg: FilterConfig | None, noise: NoiseConfig, dtm, h
         st = local_statistics((core["x"], core["y"], core["z"]), (halo_pts["x"], halo_pts["y"], halo_pts["z"]), cfg)
         stats = (st.count, st.mean_distance, st.sum_sq, st.dz)
     xyz = [np.concatenate([core[a], halo_pts[a]]) for a in "xyz"]
-    flags = tile_flags(*xyz, len(core), dtm, tile.bounds, halo, noise)
+    flags = tile_flags(*xyz, len(core), dtm, tile.bounds, halo, noise, origin)
     return (core["index"], *stats, flags)
 
 
@@ -188,6 +189,9 @@ class FilterStage(Stage):
         self.paper = "paper" in noise.methods
         if self.paper and cfg is None and not radius_auto:
             raise OptionError("filter: a radius or --radius auto is needed")
+        if run.density_dim and not self.paper:
+            raise OptionError("--density-dim needs --method paper (N^r is the paper's neighbour count; the "
+                              f"methods are {','.join(noise.methods)})")
         if run.rejected is not None and run.action is not Action.remove:
             raise OptionError("--rejected only applies to --action remove (other actions keep every point; the "
                               "default is classify)")
@@ -237,6 +241,8 @@ class FilterStage(Stage):
         h = [self.cfg.radius if self.cfg is not None else auto_radius(density)] if self.paper else []
         if self.noise.tiles:
             h.append(self.noise.halo())
+        if self.noise.rasters:  # a catalog's context: what reaches a file's raster cells near its edge
+            h.append(self.noise.raster_reach(density))
         return max(h) if h else None
 
     def run(self, ctx: StageContext) -> None:
@@ -254,7 +260,7 @@ class FilterStage(Stage):
             self.flags = cols.add("filter_flags", np.uint8)
             dtm = self.rasters.dtm if self.rasters is not None else None
             job = functools.partial(detect_tile, cfg=cfg if self.paper else None, noise=self.noise, dtm=dtm,
-                                    halo=self.halo() or 0.0)
+                                    halo=self.halo() or 0.0, origin=np.asarray(ctx.tiled.origin, np.float64))
             for idx, c, m, s2, d, f in map_tiles(job, ctx.tiled.tiles, self.run_opts.jobs):
                 pairs = [(self.flags, f)]
                 if self.paper:
@@ -297,6 +303,8 @@ class FilterStage(Stage):
             noise = is_noise(flags)
             self.rep.rejected_points += int(noise.sum())
             for name, bit in _BITS.items():
+                if name.split("_")[0] not in self.noise.methods:
+                    continue
                 hit = int(((flags & bit) != 0).sum())
                 self.rep.rejected_by[name] = self.rep.rejected_by.get(name, 0) + hit
             self._codes = (start, noise, flags)
@@ -305,8 +313,6 @@ class FilterStage(Stage):
     def _annotate(self, start: int, records, header):
         out = convert_records(records, header)
         if self.run_opts.density_dim:
-            if not self.paper:
-                raise OptionError("--density-dim needs --method paper (N^r is the paper's neighbour count)")
             out[self.run_opts.density_dim] = np.asarray(self.count[start : start + len(records)]).astype(np.uint16)
         return out
 
@@ -346,7 +352,7 @@ def cloud_rasters(tiled, noise: NoiseConfig, progress: Progress | None = None) -
     g = tiled.grid
     m = tiled.context_margin if tiled.context else 0.0
     rasters = NoiseRasters(g.x0 - m, g.y0 - m, g.x0 + g.nx * g.cell + m, g.y0 + g.ny * g.cell + m,
-                           tiled.surface_density(), noise)
+                           tiled.surface_density(), noise, np.asarray(tiled.origin, np.float64))
     for k, store in enumerate(tiled.stores):
         for start, records in store.chunks(1 << 20):
             block = to_block(records, tiled.factors[k], tiled.origin, int(tiled.offsets[k]) + start)
