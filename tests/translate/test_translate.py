@@ -200,3 +200,19 @@ def test_a_file_without_crs_cannot_be_reprojected(tmp_path):
     assert res.exit_code == 2
     line = one_line(res)
     assert str(src) in line and "--in-crs" in line
+
+
+def test_a_translate_stage_of_run_gives_the_piped_commands(tmp_path):
+    """``fgcloud run IN -o OUT ground --hag translate --crs ...``: the bytes of ground then translate piped, but
+    for the provenance VLR that names the command (and VLRs in the same order: the CRS where it was)."""
+    from tests.lasraw import without_provenance
+
+    src = shared(IGN)
+    assert invoke("ground", "-q", src, "-o", tmp_path / "g.laz", "--hag").exit_code == 0
+    res = invoke("translate", "-q", tmp_path / "g.laz", "-o", tmp_path / "piped.laz", "--crs", "EPSG:32631",
+                 "--drop-classes", "1")
+    assert res.exit_code == 0, res.output
+    res = invoke("run", src, "-o", tmp_path / "run.laz", "-q", "ground", "--hag", "translate", "--crs", "EPSG:32631",
+                 "--drop-classes", "1")
+    assert res.exit_code == 0, res.output
+    assert without_provenance(tmp_path / "run.laz") == without_provenance(tmp_path / "piped.laz")

@@ -525,7 +525,7 @@ fgcloud run city.laz -o labels.laz filter --action classify segment --keep-class
 fgcloud run city.laz -o clean.laz ground --hag filter --density-dim nr
 fgcloud run --pipeline pipeline.toml city.laz -o labels.laz
 
-STAGE is filter, sample, ground or segment, with the options of the command of that name (see
+STAGE is filter, sample, ground, segment or translate, with the options of the command of that name (see
 ``fgcloud STAGE --help``), minus the run options, which come before the first stage: -o/--output,
 --force, --tmp-dir, --report, --tile-points, -q/--quiet, --bounds, --polygon, --pipeline FILE (a TOML list of
 [[stage]] tables: name = "filter", then the options by their long names, e.g. keep_classes = "7,18").

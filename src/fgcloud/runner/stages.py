@@ -107,14 +107,14 @@ def make_stage(name: str, p: dict):
         from fgcloud.inference.segment import SegmentStage
 
         return SegmentStage(segment_config(p))
-    if name == "translate":  # fgcloud translate's catalog jobs (not a stage of fgcloud run)
+    if name == "translate":
         from fgcloud.translate import TranslateStage, translate_config
 
         return TranslateStage(translate_config(p))
     raise OptionError(f"unknown stage {name!r}: use {', '.join(STAGES)}")
 
 
-STAGES = ("filter", "sample", "ground", "segment")
+STAGES = ("filter", "sample", "ground", "segment", "translate")
 #: options of a standalone command that a stage of ``fgcloud run`` cannot honour, and what to do instead
 COMMAND_ONLY = {("segment", "preview"): "a stage of fgcloud run draws no preview: run fgcloud preview on the "
                                         "output after it"}

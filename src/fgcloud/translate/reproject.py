@@ -13,9 +13,10 @@ scale is kept, so an unchanged Z keeps its integers. A point whose reprojected i
 32 bits is an error naming the file, never a wrapped coordinate.
 
 **CRS records.** The input's CRS VLRs and EVLRs (``LASF_Projection``: WKT, GeoTIFF keys, and the
-``liblas`` WKT copy some writers add) are removed and the target's written as laspy's ``add_crs``
-does: WKT (OGC WKT 1, which every reader of LAS 1.4 takes) and the WKT bit of the global encoding
-for LAS 1.4 or point formats 6-10, else GeoTIFF keys. A 2D target keeps the input's vertical CRS
+``liblas`` WKT copy some writers add) are removed and the target's written, where the first of them was
+(else after the other VLRs), as laspy's ``add_crs`` chooses them: WKT (OGC WKT 1, which every reader
+of LAS 1.4 takes) and the WKT bit of the global encoding for LAS 1.4 or point formats 6-10, else GeoTIFF
+keys. A 2D target keeps the input's vertical CRS
 (Lambert-93 + NGF-IGN69 → UTM 31N + NGF-IGN69), since Z is not changed.
 """
 
@@ -153,10 +154,13 @@ class Reprojection:
         kept = [v for v in layout.vlrs if not _is_crs_vlr(v)]
         made, wkt_bit = crs_vlrs(self.target, layout.version, out.point_format.id)
         new = [_raw(v) for v in made]
-        removed_before = sum(1 for i, v in enumerate(layout.vlrs) if _is_crs_vlr(v)
-                             and layout.extra_vlr is not None and i < layout.extra_vlr)
-        extra_vlr = None if layout.extra_vlr is None else layout.extra_vlr - removed_before
-        vlrs = tuple(kept + new)
+        removed = [i for i, v in enumerate(layout.vlrs) if _is_crs_vlr(v)]
+        at = removed[0] if removed else len(kept)  # the new CRS records where the old ones began
+        vlrs = tuple(kept[:at] + new + kept[at:])
+        extra_vlr = layout.extra_vlr
+        if extra_vlr is not None:  # its index in the new list
+            extra_vlr -= sum(1 for i in removed if i < extra_vlr)
+            extra_vlr += len(new) if extra_vlr >= at else 0
         evlrs = tuple(v for v in layout.evlrs if not _is_crs_vlr(v))
         head = bytearray(layout.header)
         struct.pack_into("<3d", head, 131, *self.scales)
