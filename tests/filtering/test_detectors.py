@@ -3,6 +3,8 @@ can fail on a wrong formula, and the tiled pipeline equals the whole-cloud answe
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import laspy
 import numpy as np
 import pytest
@@ -180,3 +182,35 @@ def test_ring_minimum_is_the_ring():
     assert got[i, j] == min(ring)
     edge = det.ring_minimum(a, 2)[0, 0]  # clipped ring at a corner: its cells inside the raster
     assert edge == min(a[p, q] for p in range(3) for q in range(3) if max(p, q) == 2)
+
+
+@pytest.mark.slow
+def test_catalog_per_file_matches_merged(tmp_path):
+    """A catalog: each file with its neighbours' points as context gives the verdicts of the merged files.
+    ivf exactly (voxels on map multiples, context >= its halo); elm and dtm read per-cloud rasters whose
+    reference propagates (ELM's good cells) or whose fill is global (SMRF): a handful of points may differ."""
+    from fgcloud.cli.main import app
+    from tests.conftest import shared
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for k, p in enumerate(sorted(shared("als/ign/tiles_770500_6277500").glob("*.laz"))):
+        las = laspy.read(p)
+        xyz = np.stack([las.x, las.y, las.z], axis=1)
+        o = np.floor(xyz.min(axis=0))
+        inj = inject_noise(xyz - o, seed=k)
+        lo, hi = xyz.min(axis=0) - o, xyz.max(axis=0) - o
+        inside = (inj.kind < 0) | ((inj.xyz[:, :2] >= lo[:2]) & (inj.xyz[:, :2] <= hi[:2])).all(axis=1)
+        write_cloud(src / p.name, inj.xyz[inside] + o, p)
+    files = sorted(str(p) for p in src.glob("*.laz"))
+    for methods, allowed in (("ivf", 0), ("elm", 20), ("dtm", 10)):
+        per, merged = tmp_path / f"per_{methods}", tmp_path / f"merged_{methods}.laz"
+        per.mkdir()
+        for target, mode in ((per, "per-file"), (merged, "merge")):
+            res = CliRunner().invoke(app, ["filter", "-q", *files, "-o", str(target), "--catalog", mode,
+                                           "--method", methods])
+            assert res.exit_code == 0, res.output
+        a = np.concatenate([np.asarray(laspy.read(per / Path(f).name).classification) for f in files])
+        b = np.asarray(laspy.read(merged).classification)
+        assert len(a) == len(b) and (b != 1).sum() > 100
+        assert (a != b).sum() <= allowed, methods
