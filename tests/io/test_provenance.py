@@ -103,3 +103,12 @@ def test_the_command_line_is_the_cli_argv(tmp_path):
     subprocess.run([str(exe), "sample", "-q", str(shared(IGN)), "-o", str(out), "--ratio", "0.5"], check=True)
     (rec,) = fgcloud_vlrs(read_raw(out))
     assert rec["command"] == f"fgcloud sample -q {shared(IGN)} -o {out} --ratio 0.5"
+
+
+def test_a_ply_output_says_it_in_a_comment_and_reads_back(tmp_path, command):
+    res = invoke("translate", "-q", shared(IGN), "-o", tmp_path / "o.ply")
+    assert res.exit_code == 0, res.output
+    head = (tmp_path / "o.ply").read_bytes().split(b"end_header")[0].decode()
+    (line,) = [x for x in head.splitlines() if x.startswith("comment fgcloud provenance ")]
+    assert json.loads(line.split(" ", 3)[3])["command"] == command
+    assert invoke("translate", "-q", tmp_path / "o.ply", "-o", tmp_path / "o.laz").exit_code == 0

@@ -21,6 +21,7 @@ stripped before plyfile sees them. PLY files are read whole (binary ones through
 from __future__ import annotations
 
 import io
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -30,6 +31,7 @@ import numpy as np
 from laspy.point.dims import OLD_LASPY_NAMES  # names laspy maps onto its own fields: not free for extra dims
 
 from fgcloud.errors import InputError, OutputError
+from fgcloud.io import provenance
 from fgcloud.io.crs import attach_crs, crs_from_line, crs_line
 
 _LABEL_NAMES = ("classification", "class", "label", "scalar_classification", "scalar_label")
@@ -531,6 +533,9 @@ class PlyWriter:
         wkt = _crs_wkt(h)
         if wkt:
             lines.append(f"comment {_COMMENT} crs_wkt {wkt}")
+        record = provenance.find(h.vlrs)  # what wrote the file (io/provenance.py), one ASCII line of JSON
+        if record:
+            lines.append(f"comment {_COMMENT} provenance {json.dumps(record, sort_keys=True)}")
         head = "\n".join(lines) + "\n"
         self._count_pos = len(head.encode()) + len("element vertex ")
         head += f"element vertex {0:0{_COUNT_WIDTH}d}\n"

@@ -32,6 +32,9 @@ import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import laspy
+from laspy.vlrs.vlrlist import VLRList
+
 from fgcloud import __version__
 from fgcloud.io.layout import RawVlr
 
@@ -158,4 +161,7 @@ def stamp(out):
     layout = dataclasses.replace(layout, header=bytes(head), vlrs=vlrs, extra_vlr=extra_vlr)
     header = copy.copy(out.header)
     header.generating_software = SOFTWARE
+    # laspy's list too (a copy: the input's header is not touched): what a PLY output reads it from
+    header._vlrs = VLRList([v for v in out.header.vlrs if not (v.user_id == USER_ID and v.record_id == RECORD_ID)]
+                           + [laspy.VLR(USER_ID, RECORD_ID, "fgcloud provenance (JSON)", data)])
     return type(out)(layout, header, out.added)
