@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -13,6 +14,8 @@ import time
 
 import pytest
 
+from fgcloud.errors import InputError
+from fgcloud.io.layout import check_stream_header
 from tests.conftest import FIXTURES, shared
 
 CLI = [sys.executable, "-c", "from fgcloud.cli.main import main; main()"]
@@ -76,10 +79,16 @@ def header(minor=2, header_size=None, offset=None, n_vlrs=0, fmt=3, record_lengt
     (header(minor=4, fmt=6, record_length=30, count14=1 << 50), "1,125,899,906,842,624 points"),
     (header()[:100], "records of 0 bytes"),  # the zeros that follow are read as the rest of the header
 ])
-def test_corrupt_stream_headers(tmp_path, head, words):
-    rc, err, _, sent = feed(head, 64 << 20, tmp_path)
-    assert rc == 2 and "<stdin>" in err and words in err and len(err.strip().splitlines()) == 1, err
-    assert sent < 32 << 20
+def test_corrupt_stream_headers(head, words):
+    # the zeros that follow a stream's first bytes are what fgcloud reads as the rest of its header
+    with pytest.raises(InputError, match=re.escape(words)):
+        check_stream_header(head + bytes(375 - len(head)), "<stdin>")
+
+
+def test_a_corrupt_header_on_stdin_is_refused_before_the_copy(tmp_path):
+    rc, err, _, sent = feed(header(offset=100), 64 << 20, tmp_path)
+    assert rc == 2 and "<stdin>: corrupt header: points start at byte 100" in err, err
+    assert len(err.strip().splitlines()) == 1 and sent < 32 << 20
 
 
 def test_a_stream_shorter_than_a_header(tmp_path):
