@@ -90,6 +90,9 @@ RANGES: dict[str, dict[str, Range]] = {
                   "threads": Range(0, 1024), "tile_points": TILE_POINTS},
     "evaluate": {"tile_points": TILE_POINTS},
     "preview": {"size": Range(16, 16384, unit="pixels")},
+    "raster": {"resolution": Range(0, METRES, open_lo=True, unit="metres"), "cell": Range(0, 1000, open_lo=True,
+               unit="metres"), "slope": Range(0, 100, unit="(rise over run)"), "window": Range(0, 1000, unit="metres")},
+    "translate": {"retries": RETRIES},
     # [train] of a training config (``training.trainer.TrainConfig``); the integers among them are INTEGERS
     "train": {
         "epochs": Range(1, 100_000),

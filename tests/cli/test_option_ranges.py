@@ -70,11 +70,14 @@ def test_stage_values_out_of_range(tmp_path, args, option):
     (["benchmark", "--stage", "read", "--input", SRC, "--repeat", "0"], "--repeat"),
     (["evaluate", SRC, "--tile-points", "0"], "--tile-points"),
     (["preview", SRC, "-o", "p.png", "--size", "5"], "--size"),
+    (["raster", SRC, "-o", "p.tif", "--resolution", "1e308"], "--resolution"),
+    (["raster", SRC, "-o", "p.tif", "--kind", "dtm", "--window", "1e12"], "--window"),
+    (["translate", SRC, "-o", "p.las", "--retries", "1000"], "--retries"),
 ])
 def test_other_commands_values_out_of_range(tmp_path, monkeypatch, args, option):
     monkeypatch.chdir(tmp_path)
-    one_line_error(invoke(*args), option, args[-1], "valid:")
-    assert not (tmp_path / "p.png").exists()
+    one_line_error(invoke(*args), option, shown(args[-1]), "valid:")
+    assert not any(tmp_path.iterdir())
 
 
 def test_run_options_out_of_range(tmp_path):

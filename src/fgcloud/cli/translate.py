@@ -80,9 +80,11 @@ def translate_cmd(
     fgcloud translate tiles/ -o clean/ --drop-classes 7,18         # a catalog, one output each
     fgcloud translate a.laz b.laz -o ab.laz --catalog merge        # merge
     """
+    from fgcloud.limits import check as check_ranges
     from fgcloud.translate import run_translate, translate_config
 
     params = dict(locals())
+    check_ranges("translate", params)
     cfg = translate_config(params)
     rep = execute("translate", [("translate", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=500_000, quiet=quiet, executor=executor,

@@ -110,6 +110,7 @@ def make_stage(name: str, p: dict):
     if name == "translate":
         from fgcloud.translate import TranslateStage, translate_config
 
+        check_ranges("translate", p)
         return TranslateStage(translate_config(p))
     raise OptionError(f"unknown stage {name!r}: use {', '.join(STAGES)}")
 
