@@ -1,7 +1,15 @@
 """A ground model (DTM) from points: SMRF (Pingel et al. 2013) on one raster per cloud.
 
-1. **Minimum surface**: the lowest point of each cell of a grid aligned to the cloud origin (cell
-   ``cell`` metres). Isolated low points (a cell more than ``low_noise`` metres below the median of
+1. **Minimum surface**: the lowest *supported* point of each cell of a grid aligned to the cloud origin
+   (cell ``cell`` metres): of the cell's ``LOWEST`` lowest points, the lowest that has the next one within
+   ``SUPPORT`` metres above it, else the lowest. A layer of low noise (1% of the points 20 m under the
+   ground, as multipath returns) puts noise in a third of a dense survey's cells; with a plain minimum some
+   3 x 3 medians below were noise too, one surviving noise cell was enough for the opening to take the
+   terrain round it for objects, and the DTM sank 23 m: every point looked elevated (issue #28's robustness
+   matrix). Ground comes in groups of points; a noise point rarely has a second within 1 m. The price, on
+   the 33 labelled files of docs/ground.md: mean ground IoU 0.853 -> 0.850, most of it on the sparse IGN
+   forest tile (0.20 -> 0.13), where a lone ground point under a pair of canopy points is skipped.
+   Isolated low points (a cell more than ``low_noise`` metres below the median of
    its 3 x 3 neighbourhood, e.g. multipath returns) are dropped first: one of them would pull the
    whole opening down.
 2. **Empty cells** are filled from their neighbours (iterated 3 x 3 means, then the nearest
@@ -32,6 +40,10 @@ from fgcloud.runner.signals import native
 #: the raster's cells at most (40 MB per float32 raster; SMRF holds about six float64 ones): a cloud of
 #: more than 10 km2 at 1 m gets coarser cells (reported)
 MAX_CELLS = 10_000_000
+#: metres: a cell's lowest point is terrain when the next lowest lies within this above it (module docstring)
+SUPPORT = 1.0
+#: the lowest points kept per cell for the supported minimum
+LOWEST = 3
 #: ``--cell`` at least this many mean point spacings (a quarter: 16 cells per point)
 MIN_CELL_SPACINGS = 0.25
 
@@ -141,14 +153,37 @@ class RasterGrid:
         self.nx = int(np.floor(extent[0] / self.cell)) + 1
         self.ny = int(np.floor(extent[1] / self.cell)) + 1
 
-    def empty(self) -> np.ndarray:
-        return np.full((self.nx, self.ny), np.inf, dtype=np.float32)
+    def empty(self, lowest: int = 1) -> np.ndarray:
+        """inf everywhere: (nx, ny) for the plain minimum, (nx, ny, lowest) for the ``lowest`` lowest points."""
+        shape = (self.nx, self.ny) if lowest == 1 else (self.nx, self.ny, lowest)
+        return np.full(shape, np.inf, dtype=np.float32)
 
     @native
     def add(self, zmin: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> None:
-        """Lower ``zmin`` with the points (x, y, z); points outside the grid go to its edge cells."""
-        _zmin_kernel(zmin, np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
-                     self.x0, self.y0, self.cell)
+        """Lower ``zmin`` (from ``empty``) with the points (x, y, z); points outside the grid go to its edge cells."""
+        args = (np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64), self.x0, self.y0,
+                self.cell)
+        if zmin.ndim == 3:
+            _lowest_kernel(zmin, *args)
+        else:
+            _zmin_kernel(zmin, *args)
+
+
+@njit(cache=True)
+def _lowest_kernel(low, x, y, z, x0, y0, cell):  # pragma: no cover - compiled
+    """Insert each point's z into its cell's ascending list of the k lowest."""
+    nx, ny, k = low.shape
+    for p in range(len(x)):
+        i = min(max(int(math.floor((x[p] - x0) / cell)), 0), nx - 1)
+        j = min(max(int(math.floor((y[p] - y0) / cell)), 0), ny - 1)
+        v = z[p]
+        if v >= low[i, j, k - 1]:
+            continue
+        m = k - 1
+        while m > 0 and low[i, j, m - 1] > v:
+            low[i, j, m] = low[i, j, m - 1]
+            m -= 1
+        low[i, j, m] = v
 
 
 @njit(cache=True)
@@ -239,6 +274,20 @@ def drop_low_outliers(zmin: np.ndarray, depth: float) -> np.ndarray:
     return out
 
 
+def supported_minimum(lowest: np.ndarray, support: float = SUPPORT) -> np.ndarray:
+    """(nx, ny) surface of an (nx, ny, k) stack of each cell's k lowest points (ascending, inf = none): the lowest
+    point with the next within ``support`` metres above it, else the lowest (module docstring)."""
+    out = lowest[..., 0].copy()
+    found = np.zeros(out.shape, dtype=bool)
+    for i in range(lowest.shape[-1] - 1):
+        with np.errstate(invalid="ignore"):  # inf - inf in cells with fewer points
+            gap = lowest[..., i + 1] - lowest[..., i]
+        ok = ~found & np.isfinite(lowest[..., i + 1]) & (gap <= support)
+        out[ok] = lowest[..., i][ok]
+        found |= ok
+    return out
+
+
 def _median3(zmin: np.ndarray, rows: int = 256) -> np.ndarray:
     """NaN-aware 3 x 3 median, vectorised over blocks of ``rows`` rows (generic_filter is slow on large
     rasters; a whole-raster stack of the 9 shifted copies is 9 rasters of memory)."""
@@ -280,7 +329,10 @@ def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, 
 
 
 def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig) -> Dtm:
-    """The DTM of a cloud from its minimum surface (``RasterGrid.add`` over every point; inf = empty)."""
+    """The DTM of a cloud from its minimum surface (``RasterGrid.add`` over every point; inf = empty), or from
+    each cell's lowest points (``RasterGrid.empty(LOWEST)``: the supported minimum)."""
+    if zmin.ndim == 3:
+        zmin = supported_minimum(zmin)
     z, objects = smrf(np.where(np.isfinite(zmin), zmin, np.nan), grid.cell, cfg)
     gx, gy = np.gradient(z.astype(np.float64), grid.cell) if min(z.shape) > 1 else (np.zeros_like(z),) * 2
     slope = np.hypot(gx, gy).astype(np.float32)
@@ -296,7 +348,7 @@ def dtm_of_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, cfg: GroundConfig
         area = max(float(np.prod(maxs - mins)), 1.0)
         density = len(x) / area
     grid = RasterGrid(mins, maxs, cfg.cell_for(density))
-    zmin = grid.empty()
+    zmin = grid.empty(LOWEST)
     grid.add(zmin, x, y, z)
     return build_dtm(zmin, grid, cfg)
 

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fgcloud.errors import OptionError
-from fgcloud.ground.dtm import Dtm, GroundConfig, RasterGrid, build_dtm
+from fgcloud.ground.dtm import LOWEST, Dtm, GroundConfig, RasterGrid, build_dtm
 from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
 from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, run_pipeline
@@ -72,7 +72,7 @@ def cloud_dtm(tiled: TiledCloud, cfg: GroundConfig, progress: Progress | None = 
     m = tiled.context_margin if tiled.context else 0.0
     grid = RasterGrid(np.array([g.x0 - m, g.y0 - m]), np.array([g.x0 + g.nx * g.cell + m, g.y0 + g.ny * g.cell + m]),
                       cfg.cell_for(tiled.surface_density()))
-    zmin = grid.empty()
+    zmin = grid.empty(LOWEST)
     for k, store in enumerate(tiled.stores):
         for start, records in store.chunks(1 << 20):
             block = to_block(records, tiled.factors[k], tiled.origin, int(tiled.offsets[k]) + start)
