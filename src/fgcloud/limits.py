@@ -93,6 +93,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "raster": {"resolution": Range(0, METRES, open_lo=True, unit="metres"), "cell": Range(0, 1000, open_lo=True,
                unit="metres"), "slope": Range(0, 100, unit="(rise over run)"), "window": Range(0, 1000, unit="metres")},
     "translate": {"retries": RETRIES},
+    "convert": {"chunk_points": Range(1, 1_000_000_000, unit="points")},
     # [train] of a training config (``training.trainer.TrainConfig``); the integers among them are INTEGERS
     "train": {
         "epochs": Range(1, 100_000),

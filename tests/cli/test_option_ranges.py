@@ -138,3 +138,21 @@ def test_defaults_are_inside_their_ranges():
         for name, valid in ranges.items():
             assert name in params, (command, name)
             check_value(name, params[name], valid)
+
+
+def test_every_numeric_option_of_every_command_has_a_range():
+    """A new numeric option without a range here is unchecked: this test names it."""
+    import typer
+
+    # train's --label-fraction and --epochs are checked with the config they override (training.load_config)
+    elsewhere = {("train", "label_fraction"), ("train", "epochs")}
+    commands = typer.main.get_command(app).commands
+    unchecked = []
+    for command, cmd in commands.items():
+        for param in cmd.params:
+            kind = getattr(param, "type_descriptor", None)
+            annotation = repr(getattr(kind, "validation_annotation", None))
+            if ("int" in annotation or "float" in annotation) and (command, param.name) not in elsewhere:
+                if param.name not in RANGES.get(command, {}):
+                    unchecked.append(f"{command} {param.name}")
+    assert not unchecked, unchecked

@@ -36,7 +36,10 @@ def convert_cmd(
     """
     from fgcloud.cli.progress import say
     from fgcloud.convert import convert
+    from fgcloud.limits import check as check_ranges
     from fgcloud.runner.report import strict_json
+
+    check_ranges("convert", {"chunk_points": chunk_points})
 
     report = convert(Dataset(dataset).value, inputs, output, force=force, chunk_points=chunk_points,
                      log=lambda message: say(f"fgcloud convert: error: {message}"))
