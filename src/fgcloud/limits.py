@@ -4,8 +4,9 @@ A command's options (the CLI's, a ``fgcloud run`` stage's, a ``--pipeline`` TOML
 through ``check(command, params)`` before any config is built, so ``--radius 1e308`` is a
 one-line error naming the option, the value and the range, never an ``OverflowError`` deep in
 the tiling. The bounds are generous: far beyond any survey's sensible values, well inside what
-the arithmetic downstream (cells, tile margins, int64 grid indices) can hold. A light module
-(no numpy): ``filter``, ``sample`` and ``stats`` import it.
+the arithmetic downstream (cells, tile margins, int64 grid indices) can hold. A light module (no
+numpy, no torch), imported by every command while it parses. Some options have further rules their
+configs check (``--jobs 0``, ``--min-neighbors`` below ``--k``); this table is the outer bound.
 """
 
 from __future__ import annotations
