@@ -34,7 +34,7 @@ def onnxruntime():
     (onnxruntime 1.32; no session option turns it off): the import runs with ``TMPDIR`` on a folder of its
     own, removed after it.
     """
-    if "onnxruntime" in sys.modules:
+    if sys.modules.get("onnxruntime") is not None:
         return sys.modules["onnxruntime"]
     import os
     import shutil
