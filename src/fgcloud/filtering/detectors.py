@@ -60,6 +60,8 @@ AUTO = ("dtm",)
 LOW_NOISE, HIGH_NOISE = 7, 18
 #: ring radii (cells) of the pit test: a low cluster up to 16 cells across lies inside the largest ring
 PIT_RINGS = (1, 2, 4, 8, 16)
+#: the most cells of ``dtm``'s raster (0.25 km2 at 1 m; a 1 km2 tile gets 2 m cells): bounded memory
+DTM_MAX_CELLS = 250_000
 #: the rings are run again while they find more pits: a deep cluster found by the wide ring of one pass
 #: hides a shallower one next to it from that pass's narrower rings
 PIT_PASSES = 3
@@ -133,14 +135,14 @@ class NoiseConfig:
         """The halo the tile detectors need (0 for none).
 
         ivf: a point's 3 x 3 x 3 block reaches up to two voxels from it (it may sit at its voxel's edge).
-        dtm (high): a component that is noise is at most ``cluster_size`` across, so with this halo it
-        lies wholly in the tile's core + halo and at least three voxels from the halo's outer edge;
-        one that reaches the edge band (two voxels) is too wide to be noise in any tile."""
+        dtm (high): a component that is noise is at most ``cluster_size`` across, so its voxels lie within
+        ``cluster_size`` + one voxel of the core, wholly in core + halo and more than the edge band (two
+        voxels) from the halo's outer edge; one that reaches the band is too wide to be noise in any tile."""
         h = 0.0
         if "ivf" in self.methods:
             h = max(h, 2 * self.ivf_res)
         if "dtm" in self.methods:
-            h = max(h, self.cluster_size + 3 * self.cluster_voxel)
+            h = max(h, self.cluster_size + 4 * self.cluster_voxel)
         return h
 
     def raster_reach(self, density: float) -> float:
@@ -172,7 +174,7 @@ class NoiseRasters:
         self.ground_cfg = GroundConfig()
         lo, hi = np.array([x0, y0]), np.array([x1, y1])
         origin = np.zeros(2) if origin is None else np.asarray(origin[:2], np.float64)
-        self.dtm_grid = aligned_grid(lo, hi, self.ground_cfg.cell_for(density), origin)
+        self.dtm_grid = aligned_grid(lo, hi, dtm_cell(lo, hi, density), origin)
         self.elm_grid = aligned_grid(lo, hi, cfg.elm_cell, origin)
         self.dtm_zmin = self.dtm_grid.empty()
         self.elm_low = np.full((self.elm_grid.nx, self.elm_grid.ny, ELM_KEEP), np.inf)  # ascending per cell
@@ -194,10 +196,13 @@ class NoiseRasters:
             zmin = np.where(np.isfinite(self.dtm_zmin), self.dtm_zmin, np.nan)
             pits = pit_cells(zmin, self.cfg.dtm_low, self.cfg.pit_area / self.dtm_grid.cell ** 2)
             self.pits = int(pits.sum())
-            clean = np.where(pits, np.inf, self.dtm_zmin)
+            clean = np.where(pits, np.float32(np.inf), self.dtm_zmin)
+            del zmin, pits
+            self.dtm_zmin = None  # the rasters of one cloud: freed as soon as the DTM is made
             self.dtm = build_dtm(clean, self.dtm_grid, self.ground_cfg)
         if "elm" in self.cfg.methods:
             self.elm_ref = elm_reference(self.elm_low, self.cfg.elm_threshold)
+            self.elm_low = None
 
     def flags(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
         """ELM | DTM_LOW per point. (n,) uint8."""
@@ -210,6 +215,17 @@ class NoiseRasters:
             ground, slope = self.dtm.at(x, y)
             out[z < ground - (self.cfg.dtm_low + self.ground_cfg.scalar * slope)] |= DTM_LOW
         return out
+
+
+def dtm_cell(lo: np.ndarray, hi: np.ndarray, density: float) -> float:
+    """The cell of ``dtm``'s raster: ``fgcloud ground``'s (1 m, coarser when sparse), doubled until the raster
+    has at most ``DTM_MAX_CELLS`` cells. SMRF holds about 120 bytes a cell at its peak: at 1 m the raster of a
+    10^7-point cloud cost more memory than the rest of the streaming filter, and grew with the area."""
+    cell = GroundConfig().cell_for(density)
+    extent = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
+    while float(np.prod(np.floor(extent / cell) + 2)) > DTM_MAX_CELLS:
+        cell *= 2
+    return cell
 
 
 def aligned_grid(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray) -> RasterGrid:
@@ -299,7 +315,7 @@ def ring_minimum(a: np.ndarray, r: int) -> np.ndarray:
     size = 2 * r + 1
     rows = minimum_filter1d(a, size, axis=1, mode="constant", cval=np.inf)  # [i, j]: min of a[i, j-r..j+r]
     cols = minimum_filter1d(a, size, axis=0, mode="constant", cval=np.inf)
-    out = np.full(a.shape, np.inf)
+    out = np.full(a.shape, np.inf, dtype=a.dtype)
     out[r:] = np.minimum(out[r:], rows[:-r])  # row i - r
     out[:-r] = np.minimum(out[:-r], rows[r:])  # row i + r
     out[:, r:] = np.minimum(out[:, r:], cols[:, :-r])
@@ -318,7 +334,7 @@ def pit_cells(zmin: np.ndarray, depth: float, max_cells: float) -> np.ndarray:
     otherwise hide a cluster inside it."""
     from scipy import ndimage
 
-    a = np.where(np.isfinite(zmin), zmin, np.inf).astype(np.float64)
+    a = np.where(np.isfinite(zmin), zmin, np.inf).astype(np.float32)  # float32: the raster's own precision
     low = np.zeros(a.shape, bool)
     for _ in range(PIT_PASSES):
         before = int(low.sum())
@@ -414,61 +430,75 @@ def _roots(parent):  # pragma: no cover - compiled
     return out
 
 
-def components(x, y, z, size: float, origin=None) -> np.ndarray:
-    """Component label of each point: points in 26-adjacent voxels of ``size`` metres are connected. (n,) int64."""
-    keys = voxel_keys(x, y, z, size, origin)
-    u, inv = np.unique(keys, return_inverse=True)
-    parent = np.arange(len(u), dtype=np.int64)
+def voxel_components(keys: np.ndarray) -> np.ndarray:
+    """Component (the index of its root voxel) of each voxel of sorted unique ``keys``: 26-adjacent voxels
+    are connected. (m,) int64."""
+    parent = np.arange(len(keys), dtype=np.int64)
     for off in _offsets(True):
-        pos = np.minimum(np.searchsorted(u, u + off), len(u) - 1)
-        hit = np.flatnonzero(u[pos] == u + off)
+        pos = np.minimum(np.searchsorted(keys, keys + off), len(keys) - 1)
+        hit = np.flatnonzero(keys[pos] == keys + off)
         _union_pairs(parent, hit.astype(np.int64), pos[hit].astype(np.int64))
-    return _roots(parent)[inv]
+    return _roots(parent)
 
 
 def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float, float] | None,
                halo: float, cfg: NoiseConfig, origin=None) -> np.ndarray:
     """DTM_HIGH for the first ``n_core`` points (core then halo): small floating components (module docstring).
 
-    bounds : the tile's core rectangle (xmin, xmax, ymin, ymax; ``Tile.bounds``), or None for the whole cloud. A component with a
-    point in the outer band of core + halo (two voxels wide) may go on outside and is never noise: one
-    that is noise in the whole cloud is narrower than ``cluster_size`` and never reaches the band."""
+    Worked per voxel (``cluster_voxel`` metres), not per point: a component's size is its voxels' extent, its
+    height the lowest point of its voxels, taken at the centre of the voxel that holds it (the lowest key on a
+    tie), so a tile needs a few arrays of its points' size and the rest is per voxel.
+    bounds : the tile's core rectangle (xmin, xmax, ymin, ymax; ``Tile.bounds``), or None for the whole cloud.
+    A component with a voxel in the outer band of core + halo (two voxels wide) may go on outside and is
+    never noise: one that is noise in the whole cloud is at most ``cluster_size`` across, so its voxels lie
+    within ``cluster_size`` + one voxel of the core, and the band starts a voxel further out."""
     out = np.zeros(n_core, np.uint8)
     if len(x) == 0 or n_core == 0:
         return out
-    x, y, z = (np.asarray(a, np.float64) for a in (x, y, z))
-    lab = components(x, y, z, cfg.cluster_voxel, origin)
-    u, inv, cnt = np.unique(lab, return_inverse=True, return_counts=True)
+    size = cfg.cluster_voxel
+    keys = voxel_keys(x, y, z, size, origin)
+    u, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
+    del keys
+    zlow_v = np.full(len(u), np.inf)
+    np.minimum.at(zlow_v, inv, np.asarray(z, np.float64))
+    root = voxel_components(u)
+    mask = (1 << 21) - 1
+    vi = ((u >> 42) & mask) - _BIAS  # voxel indices (block coordinates shifted to map multiples)
+    vj = ((u >> 21) & mask) - _BIAS
     m = len(u)
-    xmin = np.full(m, np.inf)
-    xmax = np.full(m, -np.inf)
-    ymin, ymax, zlow = xmin.copy(), xmax.copy(), np.full(m, np.inf)
-    np.minimum.at(xmin, inv, x)
-    np.maximum.at(xmax, inv, x)
-    np.minimum.at(ymin, inv, y)
-    np.maximum.at(ymax, inv, y)
-    np.minimum.at(zlow, inv, z)
-    small = (cnt <= cfg.cluster_points) & (xmax - xmin <= cfg.cluster_size) & (ymax - ymin <= cfg.cluster_size)
+    count = np.bincount(root, weights=cnt, minlength=m)
+    lo_i, hi_i = np.full(m, np.iinfo(np.int64).max), np.full(m, np.iinfo(np.int64).min)
+    lo_j, hi_j = lo_i.copy(), hi_i.copy()
+    np.minimum.at(lo_i, root, vi)
+    np.maximum.at(hi_i, root, vi)
+    np.minimum.at(lo_j, root, vj)
+    np.maximum.at(hi_j, root, vj)
+    small = (count <= cfg.cluster_points) & ((hi_i - lo_i + 1) * size <= cfg.cluster_size) \
+        & ((hi_j - lo_j + 1) * size <= cfg.cluster_size) & (count > 0)
+    shift = np.zeros(3) if origin is None else np.mod(np.asarray(origin, np.float64), size)
     if bounds is not None:
-        band = 2 * cfg.cluster_voxel
+        band = 2 * size
         x0, x1, y0, y1 = bounds  # infinite on the cloud's outer sides: no band there
-        edge = (x < x0 - halo + band) | (x > x1 + halo - band) | (y < y0 - halo + band) | (y > y1 + halo - band)
+        left, right = vi * size - shift[0], (vi + 1) * size - shift[0]  # the voxel's x range
+        bottom, top = vj * size - shift[1], (vj + 1) * size - shift[1]
+        edge = (left < x0 - halo + band) | (right > x1 + halo - band) | (bottom < y0 - halo + band) \
+            | (top > y1 + halo - band)
         touches = np.zeros(m, bool)
-        touches[inv[edge]] = True
+        touches[root[edge]] = True
         small &= ~touches
     cand = np.flatnonzero(small)
     if len(cand) == 0:
         return out
-    # the DTM under each candidate component's lowest point
+    order = np.lexsort((u, zlow_v, root))  # by component, then lowest z, then key
+    first = order[np.r_[0, np.flatnonzero(np.diff(root[order])) + 1]]
     lowest = np.full(m, -1, np.int64)
-    order = np.lexsort((y, x, z, inv))  # by component, then z (ties by position: the same in every tile)
-    first = np.r_[0, np.flatnonzero(np.diff(inv[order])) + 1]
-    lowest[inv[order[first]]] = order[first]
-    p = lowest[cand]
-    ground, _ = dtm.at(x[p], y[p])
+    lowest[root[first]] = first
+    v = lowest[cand]
+    cx, cy = (vi[v] + 0.5) * size - shift[0], (vj[v] + 0.5) * size - shift[1]
+    ground, _ = dtm.at(cx, cy)
     high = np.zeros(m, bool)
-    high[cand[zlow[cand] - ground > cfg.dtm_high]] = True
-    out[high[inv[:n_core]]] = DTM_HIGH
+    high[cand[zlow_v[v] - ground > cfg.dtm_high]] = True
+    out[high[root[inv[:n_core]]]] = DTM_HIGH
     return out
 
 
