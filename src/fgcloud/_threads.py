@@ -8,7 +8,8 @@ thread, as a parallel kernel's would), inside a ``native_section``.
 
 The ranges are blocks of at most ``BLOCK_ROWS`` rows, taken in turn by the threads: a stop signal
 (``fgcloud.runner.signals``) is handled by the waiting main thread, the threads take no block after it,
-and it is raised once the blocks in progress are done, instead of after the whole kernel.
+and it is raised once the blocks in progress are done, instead of after the whole kernel (on a calling
+thread other than the main one, as ``Interrupted``).
 """
 
 from __future__ import annotations

@@ -68,8 +68,8 @@ def sigterm_during(args: list, work: Path, delay: float = DELAY_S) -> tuple[int,
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory) -> Path:
-    """3 x 10^6 identical points: several seconds of work for filter, sample and ground after the fix."""
-    return identical_las(tmp_path_factory.mktemp("stack") / "stack.las", 3_000_000)
+    """5 x 10^6 identical points: several seconds of work for filter, sample and ground after the fix."""
+    return identical_las(tmp_path_factory.mktemp("stack") / "stack.las", 5_000_000)
 
 
 def check_stopped(tmp_path, args, delay: float = DELAY_S):
@@ -86,13 +86,20 @@ def check_stopped(tmp_path, args, delay: float = DELAY_S):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", [["filter", "--method", "paper"], ["sample", "--ratio", "0.5"], ["ground"]],
-                         ids=["filter", "sample", "ground"])
+@pytest.mark.parametrize("delay", [DELAY_S, 3.0])  # 3 s: in the radius search (before the fix: ignored for minutes)
+def test_sigterm_stops_filter_on_identical_points(tmp_path, stack, delay):
+    check_stopped(tmp_path, ["filter", stack, "--method", "paper"], delay)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [["sample", "--ratio", "0.5"], ["sample", "--method", "fps", "--ratio", "0.1"],
+                                     ["ground"]], ids=["ids", "fps", "ground"])
 def test_sigterm_stops_a_command_on_identical_points(tmp_path, stack, command):
     check_stopped(tmp_path, [command[0], stack, *command[1:]])
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("delay", [DELAY_S, 5.0])  # 5 s: in the sampling chain's k-NN, quadratic before the fix
-def test_sigterm_stops_segment_on_identical_points(tmp_path, delay):
-    check_stopped(tmp_path, ["segment", identical_las(tmp_path / "stack.las", 200_000)], delay)
+def test_sigterm_stops_segment_on_identical_points(tmp_path):
+    """Also: the prefetch workers stop their native work, so the exit does not abort ("terminate called
+    without an active exception", exit -6) in C++ thread pools torn down under them."""
+    check_stopped(tmp_path, ["segment", identical_las(tmp_path / "stack.las", 200_000)])

@@ -275,6 +275,9 @@ def predict_tiles(predictor: Predictor, tiles: Sequence[Tile], workers: int = 1,
         stop.set()
         for _ in threads:
             budget.release()
+        # a worker in native work (stopped between blocks on a signal) must leave it before the process exits
+        for th in threads:
+            th.join(timeout=5.0)
 
 
 def _flush(predictor: Predictor, pending: list, on_tile: Callable[[Tile], None] | None):

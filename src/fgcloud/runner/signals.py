@@ -91,18 +91,23 @@ def native_section():
 
 
 def cancelled() -> bool:
-    """True while a stop signal that came during a native section waits to be raised: long native work
-    on any thread looks at it between blocks and stops taking new ones."""
-    return _pending is not None
+    """True once a stop signal has come (the run is stopping): long native work on any thread looks at
+    it between blocks and takes no new one."""
+    return _pending is not None or received is not None
 
 
 def checkpoint() -> None:
-    """Between two blocks of native work on the main thread: raise a stop signal that came during the
-    last block (a no-op on other threads, whose caller raises it)."""
+    """Between two blocks of native work: on the main thread, raise a stop signal that came during the
+    last block; on another (segment's prefetch workers), raise ``Interrupted`` once the run is stopping,
+    so that the thread leaves its native work instead of running on, while the process exits, into
+    C++ thread pools being torn down."""
     global _pending
-    if _pending is not None and threading.current_thread() is threading.main_thread():
-        signum, _pending = _pending, None
-        _raise(signum)
+    if threading.current_thread() is threading.main_thread():
+        if _pending is not None:
+            signum, _pending = _pending, None
+            _raise(signum)
+    elif received is not None:
+        raise Interrupted(received)
 
 
 def interruptible(fn, *args, stop=None, **kwargs):
