@@ -361,10 +361,27 @@ def voxel_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: float, origin=
     alone and the merged files then share voxels, the keys differing by a constant)."""
     shift = np.zeros(3) if origin is None else np.mod(np.asarray(origin, np.float64), size)
     out = np.zeros(len(x), np.int64)
+    tmp = np.empty(len(x), np.float64)
     for axis, (v, bits) in enumerate(((x, 42), (y, 21), (z, 0))):
-        idx = np.floor((np.asarray(v, np.float64) + shift[axis]) / size + EPS).astype(np.int64) + _BIAS
-        out |= idx << bits
+        np.add(v, shift[axis], out=tmp)  # in place: a tile's keys cost 16 bytes a point, not 40
+        tmp /= size
+        tmp += EPS
+        np.floor(tmp, out=tmp)
+        out |= (tmp.astype(np.int64) + _BIAS) << bits
     return out
+
+
+def part_keys(parts, size: float, origin=None) -> np.ndarray:
+    """``voxel_keys`` of the points of every part ((x, y, z) per part: a tile's core, then its halo), in order."""
+    return np.concatenate([voxel_keys(x, y, z, size, origin) for x, y, z in parts])
+
+
+def _per_part(inv: np.ndarray, parts):
+    """(slice of ``inv``, z) of each part."""
+    a = 0
+    for _, _, z in parts:
+        yield inv[a : a + len(z)], np.asarray(z, np.float64)
+        a += len(z)
 
 
 def _offsets(forward: bool) -> np.ndarray:
@@ -377,13 +394,14 @@ def _offsets(forward: bool) -> np.ndarray:
     return out[out > 0] if forward else out
 
 
-def ivf_flags(x, y, z, n_core: int, cfg: NoiseConfig, origin=None) -> np.ndarray:
-    """IVF (| BELOW) for the first ``n_core`` of the points (core then halo). (n_core,) uint8.
-
-    A point is noise when its 3 x 3 x 3 voxel block holds at most ``ivf_n`` points besides itself."""
-    keys = voxel_keys(x, y, z, cfg.ivf_res, origin)
-    u, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
-    zsum = np.bincount(inv, weights=np.asarray(z, np.float64), minlength=len(u))
+def ivf_flags(parts, n_core: int, cfg: NoiseConfig, origin=None) -> np.ndarray:
+    """IVF (| BELOW) for the ``n_core`` points of the first part (parts: (x, y, z) of the core, then the halo).
+    (n_core,) uint8. A point is noise when its 3 x 3 x 3 voxel block holds at most ``ivf_n`` points besides
+    itself."""
+    u, inv, cnt = np.unique(part_keys(parts, cfg.ivf_res, origin), return_inverse=True, return_counts=True)
+    zsum = np.zeros(len(u))
+    for sub, z in _per_part(inv, parts):
+        zsum += np.bincount(sub, weights=z, minlength=len(u))
     block = np.zeros(len(u), np.int64)
     bz = np.zeros(len(u))
     for off in _offsets(False):
@@ -396,7 +414,7 @@ def ivf_flags(x, y, z, n_core: int, cfg: NoiseConfig, origin=None) -> np.ndarray
     out = np.zeros(n_core, np.uint8)
     noise = others <= cfg.ivf_n
     out[noise] = IVF
-    zc = np.asarray(z[:n_core], np.float64)
+    zc = np.asarray(parts[0][2], np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_others = (bz[c] - zc) / others
     out[noise & (others > 0) & (zc < mean_others)] |= BELOW
@@ -441,7 +459,7 @@ def voxel_components(keys: np.ndarray) -> np.ndarray:
     return _roots(parent)
 
 
-def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float, float] | None,
+def high_flags(parts, n_core: int, dtm: Dtm, bounds: tuple[float, float, float, float] | None,
                halo: float, cfg: NoiseConfig, origin=None) -> np.ndarray:
     """DTM_HIGH for the first ``n_core`` points (core then halo): small floating components (module docstring).
 
@@ -453,14 +471,13 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
     never noise: one that is noise in the whole cloud is at most ``cluster_size`` across, so its voxels lie
     within ``cluster_size`` + one voxel of the core, and the band starts a voxel further out."""
     out = np.zeros(n_core, np.uint8)
-    if len(x) == 0 or n_core == 0:
+    if n_core == 0:
         return out
     size = cfg.cluster_voxel
-    keys = voxel_keys(x, y, z, size, origin)
-    u, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
-    del keys
+    u, inv, cnt = np.unique(part_keys(parts, size, origin), return_inverse=True, return_counts=True)
     zlow_v = np.full(len(u), np.inf)
-    np.minimum.at(zlow_v, inv, np.asarray(z, np.float64))
+    for sub, z in _per_part(inv, parts):
+        np.minimum.at(zlow_v, sub, z)
     root = voxel_components(u)
     mask = (1 << 21) - 1
     vi = ((u >> 42) & mask) - _BIAS  # voxel indices (block coordinates shifted to map multiples)
@@ -502,15 +519,18 @@ def high_flags(x, y, z, n_core: int, dtm: Dtm, bounds: tuple[float, float, float
     return out
 
 
-def tile_flags(x, y, z, n_core: int, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig,
-               origin=None) -> np.ndarray:
+def tile_flags(parts, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig, origin=None) -> np.ndarray:
     """IVF | DTM_HIGH | BELOW for the core points of one tile (or of a whole cloud). (n_core,) uint8.
-    origin : the cloud origin (map coordinates of block (0, 0, 0)), for voxels aligned across files."""
+
+    parts : [(x, y, z) of the core, (x, y, z) of the halo, ...] (block coordinates; never concatenated: a
+    tile's coordinates are 24 bytes a point). origin : the cloud origin (map coordinates of block (0, 0, 0)),
+    for voxels aligned across files."""
+    n_core = len(parts[0][0])
     out = np.zeros(n_core, np.uint8)
     if "ivf" in cfg.methods:
-        out |= ivf_flags(x, y, z, n_core, cfg, origin)
+        out |= ivf_flags(parts, n_core, cfg, origin)
     if "dtm" in cfg.methods and dtm is not None:
-        out |= high_flags(x, y, z, n_core, dtm, bounds, halo, cfg, origin)
+        out |= high_flags(parts, n_core, dtm, bounds, halo, cfg, origin)
     return out
 
 
@@ -560,5 +580,5 @@ def detect_array(xyz: np.ndarray, cfg: NoiseConfig, density: float | None = None
         out |= rasters.flags(x, y, z)
         dtm = rasters.dtm
     if cfg.tiles:
-        out |= tile_flags(x, y, z, n, dtm, None, 0.0, cfg, origin)
+        out |= tile_flags([(x, y, z)], dtm, None, 0.0, cfg, origin)
     return out

@@ -171,8 +171,8 @@ def detect_tile(tile: Tile, cfg: FilterConfig | None, noise: NoiseConfig, dtm, h
     if cfg is not None:
         st = local_statistics((core["x"], core["y"], core["z"]), (halo_pts["x"], halo_pts["y"], halo_pts["z"]), cfg)
         stats = (st.count, st.mean_distance, st.sum_sq, st.dz)
-    xyz = [np.concatenate([core[a], halo_pts[a]]) for a in "xyz"]
-    flags = tile_flags(*xyz, len(core), dtm, tile.bounds, halo, noise, origin)
+    parts = [(block["x"], block["y"], block["z"]) for block in (core, halo_pts)]
+    flags = tile_flags(parts, dtm, tile.bounds, halo, noise, origin)
     return (core["index"], *stats, flags)
 
 
