@@ -46,10 +46,14 @@ def filter_config(p: dict):
         cfg = FilterConfig(radius=r, **base)
     else:
         FilterConfig(**base)  # validate the other options before any reading
-    run = FilterRun(action=Action(_v(p["action"])), noise_class=p["noise_class"], rejected=p["rejected"],
+    # the defaults (classify, auto) follow the options that only the old ones serve, so that a command line
+    # written for them keeps its meaning: --rejected implies remove, --density-dim the paper's neighbour counts
+    action = p.get("action") or ("remove" if p.get("rejected") else "classify")
+    method = p.get("method") or ("paper" if p.get("density_dim") else "auto")
+    run = FilterRun(action=Action(_v(action)), noise_class=p["noise_class"], rejected=p["rejected"],
                     density_dim=p["density_dim"], jobs=p["jobs"], tile_points=p.get("tile_points", 500_000),
                     force=p.get("force", False), tmp_dir=p.get("tmp_dir"),
-                    noise=NoiseConfig(methods=parse_methods(p.get("method", "auto"))))
+                    noise=NoiseConfig(methods=parse_methods(method)))
     run.noise_code()
     return cfg, run, auto, base
 
