@@ -27,16 +27,13 @@ FILES = {
     "house": ("als/au/house.laz", "asprs"),
 }
 
-_LOW1 = ("the SMRF DTM follows the 1% layer of low noise (truth ground a median 23-25 m above it, 0.1 m clean), "
-         "so the height feature calls every point high")
+# low1 (1% of the points 20-25 m under the ground) failed for every model until session 12's supported minimum
+# (ground/dtm.py): the DTM sank 23-25 m. fgnet-v0-ign still fails: its height input is the 10 m cell minimum.
 #: (model, file, perturbation) -> why it fails, with the figure measured by benchmarks/robustness.py (seed 0)
 KNOWN_FAILURES = {
     ("fgnet-v0-ign-dtm", "ign", "thin10"): "mIoU 0.433 vs 0.909 clean (2.4 pt/m2: below its 8-39 pt/m2 training)",
     ("fgnet-v0-ign-dtm", "house", "thin10"): "mIoU 0.332 vs 0.868 clean (3.2 pt/m2: below its training range)",
     ("fgnet-v0-ign-dtm", "house", "single"): "mIoU 0.374 vs 0.868 clean (54.8% building, truth 13.2%)",
-    ("fgnet-v0-ign-dtm", "house", "low1"): f"mIoU 0.393 vs 0.868 clean (62.1% building): {_LOW1}",
-    ("fgnet-v0-multi", "ign", "low1"): f"mIoU 0.331 vs 0.863 clean (77.5% building): {_LOW1}",
-    ("fgnet-v0-multi", "house", "low1"): f"97.6% building where the truth has 13.2%, mIoU 0.066: {_LOW1}",
     ("fgnet-v0-ign", "ign", "thin10"): "mIoU 0.396 vs 0.900 clean",
     ("fgnet-v0-ign", "ign", "low1"): "mIoU 0.217 vs 0.900 clean (79.7% building)",
     ("fgnet-v0-ign", "dk", "thin10"): "99.7% building where the truth has 18.5%",
