@@ -227,10 +227,15 @@ def test_folded_batchnorm_is_the_same_affine_map():
         assert mlp.folded(x) is None  # training: batch statistics
 
 
-def test_overflowing_activations_are_an_error_not_labels(tmp_path):
-    """A dense 15 m roof (~670 pt/m2) in 2 km of sparse ground: the tile's median radius is centimetres, the
-    ground points' neighbours are ~100 m away, and the activations overflow float32 (with the torch layer
-    too). The fused kernel must not crash on it (it raised ZeroDivisionError), and no label may come from NaN."""
+def test_overflowing_activations_are_an_error_not_labels(tmp_path, monkeypatch):
+    """A dense 15 m roof (~670 pt/m2) in 2 km of sparse ground: the tile's median radius is centimetres and the
+    ground points' neighbours are ~100 m away. Until session 12 the activations overflowed float32 on it (the
+    sparse ground points made the coarse levels); the fused kernel must not crash on it (it raised
+    ZeroDivisionError). The sampling chain now keeps those isolated points out of the coarse levels, and the file
+    segments. Whatever makes the output overflow, no label may come from NaN: a non-finite network output is a
+    one-line error with nothing written (forced here, since no shipped model overflows on this file any more)."""
+    from fgcloud.inference.predict import Predictor
+
     rng = np.random.default_rng(2)
     n = 150_000
     roof = np.c_[600000 + rng.random((n, 2)) * 15, np.full(n, 112.0)]
@@ -244,6 +249,18 @@ def test_overflowing_activations_are_an_error_not_labels(tmp_path):
     las.intensity = rng.integers(0, 1000, len(xyz))
     src, out = tmp_path / "roof.las", tmp_path / "out.las"
     las.write(src)
+    result = runner.invoke(app, ["segment", str(src), "-o", str(out), "-q"])
+    assert result.exit_code == 0 and out.exists(), result.output
+    assert "not finite" not in result.output
+    out.unlink()
+    real = Predictor._logits
+
+    def overflowing(self, batch):
+        logits = real(self, batch)
+        logits[::7] = float("nan")
+        return logits
+
+    monkeypatch.setattr(Predictor, "_logits", overflowing)
     result = runner.invoke(app, ["segment", str(src), "-o", str(out), "-q"])
     assert result.exit_code == 2, result.output
     assert "network's output is not finite" in result.output and str(src) in result.output

@@ -6,8 +6,9 @@ of the network: the DTM (SMRF, ``fgcloud.ground``) says which points lie on the 
 more than 2 m above it, and the return numbers say which points are last returns. ``segment`` tallies, on
 every run, each predicted class against those height bands (``Tally``), and ``judge`` compares:
 
-* **one class**: a class takes >= ``one_class`` of the file, and it is not ground on a file whose points
-  lie on the DTM (a flat field may well be 95% ground);
+* **one class**: a class takes >= ``one_class`` of the file, and the DTM disagrees: it is ground on a file with
+  >= ``min_band`` of its points 2 m above the DTM, or another class on a file with >= ``min_band`` on the terrain
+  (a flat field may well be 95% ground, a rooftop scan 98% building);
 * **no ground**: the DTM finds >= ``terrain_band`` of the points on the terrain, but fewer than
   ``ground_kept`` of those are labelled ground or water (a file written all vegetation or all building; a
   shrubland labelled low vegetation keeps a quarter of its terrain points ground: Hawaii, 0.24);
@@ -85,7 +86,10 @@ def judge(tally: Tally, bounds: GuardBounds = GuardBounds()) -> dict:
     out.update(shares=shares, evidence=evidence)
     failed = []
     top = max(shares, key=shares.get)
-    if shares[top] >= bounds.one_class and not (top == "ground" and band_share["elevated"] < bounds.min_band):
+    # a file that is nearly all ground is a flat field; one that is nearly all roof or canopy, with no terrain
+    # the DTM can find, is a rooftop or canopy scan: one class is implausible only against the DTM's evidence
+    agrees = band_share["elevated"] < bounds.min_band if top == "ground" else band_share["terrain"] < bounds.min_band
+    if shares[top] >= bounds.one_class and not agrees:
         failed.append(f"{shares[top]:.1%} of the points labelled {top}, where the DTM puts "
                       f"{band_share['terrain']:.0%} on the terrain and {band_share['elevated']:.0%} more than 2 m above it")
     if gi is not None:
