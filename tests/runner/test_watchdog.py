@@ -86,9 +86,9 @@ def check_stopped(tmp_path, args, delay: float = DELAY_S):
 
 
 @pytest.mark.slow
-# 4 s: in the radius search, after reading and tiling (before the fix: ignored for minutes); the run ends 1-2 s
-# later on the dev machine, so a much faster machine needs a larger stack (the test then fails, saying so)
-@pytest.mark.parametrize("delay", [DELAY_S, 4.0])
+# 2.5 s: in the radius search, after reading and tiling (before the fix: ignored for minutes); at 4 s the run had
+# ended on a quiet dev machine; a much faster machine needs a larger stack (the test then fails, saying so)
+@pytest.mark.parametrize("delay", [DELAY_S, 2.5])
 def test_sigterm_stops_filter_on_identical_points(tmp_path, stack, delay):
     check_stopped(tmp_path, ["filter", stack, "--method", "paper"], delay)
 
