@@ -1,4 +1,5 @@
-"""Memory does not grow with the file (issue #19): peak anonymous and total RSS at 10^7 points within 20% of 10^6."""
+"""Memory does not grow with the file (issue #19): peak anonymous and total RSS at 10^7 points within 20% of 10^6;
+and the spill's memory does not grow with the halo (issue #29)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,47 @@ COMMANDS = {
     "sample": lambda src, out: ["sample", "-q", src, "-o", out, "--ratio", "0.25"],
     "stats": lambda src, out: ["stats", "--json", src],
 }
+
+
+def spill_peak(paths, tmp_path, halo: float) -> tuple[int, int]:
+    """(traced peak of the spill's chunk loop, bytes of its candidate map): six IGN tiles (411,318 points) in tiles
+    of 100,000, one chunk. The candidate map (cell -> tiles) is built before tracing: it depends on the grid and
+    the tiles, not on the points."""
+    import tracemalloc
+
+    from fgcloud.io import open_cloud
+    from fgcloud.tiling import TiledCloud
+    from fgcloud.tiling.plan import split_tiles
+
+    tiled = TiledCloud([open_cloud(p) for p in paths], tmp_path)
+    tiled.decode()
+    tiled.halo = halo
+    cand = tiled._halo_candidates(split_tiles(tiled.histogram, 100_000))
+    tiled._halo_candidates = lambda rects: cand
+    tracemalloc.start()
+    try:
+        tiled.spill(100_000, halo, chunk_points=500_000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert sum(t.n_halo for t in tiled.tiles) > (1.5 * tiled.n_points if halo else -1)
+    return peak, sum(a.nbytes for a in cand)
+
+
+def test_the_spill_does_not_grow_with_the_halo(tmp_path):
+    """The filter's default (dtm) asks a 28 m halo: about two halo copies a point here, seven around tiles of
+    20,000 points. Every (point, candidate tile) pair of a chunk was tested at once, about 100 bytes a pair: the
+    spill's peak grew with the halo and the tile count (the 10^7-point peak of the slow test below, 301 MB against
+    232 at 10^6). Now the pairs go HALO_PAIRS at a time: a wide halo costs one slice of pairs more, whatever the
+    chunk."""
+    from fgcloud.tiling.tiled import HALO_PAIRS
+
+    paths = sorted(shared("als/ign/tiles_770500_6277500").glob("*.laz"))
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    narrow, _ = spill_peak(paths, tmp_path / "a", 0.0)
+    wide, cand = spill_peak(paths, tmp_path / "b", 28.0)
+    assert wide - narrow <= cand + 150 * HALO_PAIRS, (narrow, wide, cand)
 
 
 @pytest.fixture(scope="module")

@@ -80,6 +80,11 @@ HALO_SLACK = 1e-6
 #: 2,000 points on a 650 pt/m2 scan: 5 GB of spill for 0.5 M points); such options are refused.
 MAX_HALO_RATIO = 4
 HALO_FREE_POINTS = 2_000_000
+#: (point, candidate tile) pairs the spill tests at a time: about 100 bytes a pair in its temporaries, and a
+#: halo wider than the histogram's cells gives a point several candidates (a 28 m halo around tiles of 20,000
+#: points: 7 a point), so a chunk's pairs at once made the spill's peak grow with the halo and the tile count
+#: (120 MB instead of 16 for a chunk of 411,000 points); slicing keeps each halo file's points in order
+HALO_PAIRS = 1 << 17
 #: at most this many tiles (each is two files and a job)
 MAX_TILES = 1_000_000
 
@@ -552,19 +557,9 @@ class TiledCloud:
                 _append_grouped(raw, tile_of, [p for p, _ in paths], core_n)
                 if self.halo > 0 and len(cand):
                     cell = ix * grid.ny + iy
-                    counts = ptr[cell + 1] - ptr[cell]
-                    point = np.repeat(np.arange(len(raw)), counts)
-                    first = np.repeat(ptr[cell] - np.cumsum(counts) + counts, counts)
-                    t = cand[np.arange(len(point)) + first]
-                    h = self.halo + HALO_SLACK
-                    x, y = px[point], py[point]
-                    b = bounds[t]
-                    inside = (
-                        (t != tile_of[point])
-                        & (x >= b[:, 0] - h) & (x < b[:, 1] + h)
-                        & (y >= b[:, 2] - h) & (y < b[:, 3] + h)
-                    )
-                    _append_grouped(raw[point[inside]], t[inside], [p for _, p in paths], halo_n)
+                    for a, b in _pair_slices(ptr[cell + 1] - ptr[cell]):
+                        self._spill_halo(raw[a:b], px[a:b], py[a:b], cell[a:b], tile_of[a:b], ptr, cand, bounds,
+                                         [p for _, p in paths], halo_n)
                 if progress:
                     progress("tile", len(rec))
         context_n = np.zeros(n_tiles, dtype=np.int64)
@@ -576,6 +571,25 @@ class TiledCloud:
                  str(context_paths[t]) if context_n[t] else "", int(context_n[t]))
             for t in range(n_tiles)
         ]
+
+    def _spill_halo(self, raw: np.ndarray, px: np.ndarray, py: np.ndarray, cell: np.ndarray, tile_of: np.ndarray,
+                    ptr: np.ndarray, cand: np.ndarray, bounds: np.ndarray, paths: list[Path],
+                    halo_n: np.ndarray) -> None:
+        """Append the points (one slice of a chunk, in order) to the halo file of every candidate tile of their
+        cell (``_halo_candidates``) whose rectangle they lie within ``halo`` of."""
+        counts = ptr[cell + 1] - ptr[cell]
+        point = np.repeat(np.arange(len(raw)), counts)
+        first = np.repeat(ptr[cell] - np.cumsum(counts) + counts, counts)
+        t = cand[np.arange(len(point)) + first]
+        h = self.halo + HALO_SLACK
+        x, y = px[point], py[point]
+        b = bounds[t]
+        inside = (
+            (t != tile_of[point])
+            & (x >= b[:, 0] - h) & (x < b[:, 1] + h)
+            & (y >= b[:, 2] - h) & (y < b[:, 3] + h)
+        )
+        _append_grouped(raw[point[inside]], t[inside], paths, halo_n)
 
     def codec(self) -> SpillCodec:
         """How this cloud's spill files decode (see ``SpillCodec``)."""
@@ -676,6 +690,18 @@ def histogram_density(hist: np.ndarray, cell: float) -> float:
 
 def _f3(factors: tuple[float, float]) -> np.ndarray:
     return np.array([factors[0], factors[0], factors[1]])
+
+
+def _pair_slices(counts: np.ndarray) -> Iterator[tuple[int, int]]:
+    """Consecutive slices [a, b) of a chunk's points holding at most HALO_PAIRS (point, candidate tile) pairs
+    each (at least one point). ``counts`` : (n,) candidate tiles per point."""
+    ends = np.cumsum(counts)
+    a = 0
+    while a < len(counts):
+        done = int(ends[a - 1]) if a else 0
+        b = max(int(np.searchsorted(ends, done + HALO_PAIRS, side="right")), a + 1)
+        yield a, b
+        a = b
 
 
 def _append_grouped(block: np.ndarray, tile: np.ndarray, paths: list[Path], counts: np.ndarray) -> None:
