@@ -7,7 +7,7 @@ give it the cores. ``split(kernel, n, *args)`` calls ``kernel(lo, hi, *args)`` o
 thread, as a parallel kernel's would), inside a ``native_section``.
 
 The ranges are blocks of at most ``BLOCK_ROWS`` rows, taken in turn by the threads: a stop signal
-(``fgcloud.runner.signals``) is handled by the waiting main thread, the threads take no block after it,
+(``fgcloud.signals``) is handled by the waiting main thread, the threads take no block after it,
 and it is raised once the blocks in progress are done, instead of after the whole kernel (on a calling
 thread other than the main one, as ``Interrupted``).
 """
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 
-from fgcloud.runner.signals import cancelled, checkpoint, native_section
+from fgcloud.signals import cancelled, checkpoint, native_section
 
 #: rows below which a kernel runs on the calling thread alone
 MIN_ROWS_PER_THREAD = 512

@@ -230,7 +230,7 @@ def test_a_ctrl_c_outside_the_command_body_still_gets_its_line(monkeypatch, caps
     closes, as when Ctrl-C lands just after a catalog's last file) into a silent exit 130. CI caught the
     catalog test above getting exit 130 and an empty stderr."""
     from fgcloud.cli import main as cli
-    from fgcloud.runner import signals
+    from fgcloud import signals
 
     toy = typer.Typer()
 
@@ -264,7 +264,7 @@ def test_after_sigkill_the_next_run_reclaims_what_was_left(tmp_path, big_laz):
     assert leftovers(out) and leftovers(work), "SIGKILL left nothing: the test did not hit the write phase"
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])  # a run that is still going:
     try:
-        from fgcloud.runner.workdir import make_workdir
+        from fgcloud.workdir import make_workdir
 
         alive, fd = make_workdir(work)  # ...its folder is locked by this test process
         res = invoke("filter", "-q", FIXTURES / "warsaw_small.las", "-o", out / "small.las", "--tmp-dir", work)

@@ -121,7 +121,7 @@ def run_one(cli, run: dict) -> dict:
     saved_tempdir, saved_env = tempfile.tempdir, os.environ.get("TMPDIR")
     tempfile.tempdir = str(tmp)
     os.environ["TMPDIR"] = str(tmp)
-    from fgcloud.runner import signals
+    from fgcloud import signals
 
     signals.received = None
     saved_argv = sys.argv

@@ -217,7 +217,7 @@ def test_blocks_of_rows_at_inference_give_the_same_bits(sample):
     with the shipped weights on a real tile."""
     from fgcloud.inference.segment import SegmentRun, load_predictor
     from fgcloud.io import open_cloud
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.workdir import WorkFolder
     from fgcloud.tiling.tiled import TiledCloud
 
     predictor = load_predictor(SegmentRun(device="cpu", compile="off"))[0]

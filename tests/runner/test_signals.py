@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fgcloud._threads import split
-from fgcloud.runner import signals
+from fgcloud import signals
 from fgcloud.spatial import gridsearch
 from tests.conftest import REPO
 
@@ -133,7 +133,7 @@ def test_sigterm_ends_an_onnx_run_that_never_returns():
     from types import SimpleNamespace
     import fgcloud.models.export as export
     from fgcloud.inference.backends import OnnxNetwork, onnx_session
-    from fgcloud.runner import signals
+    from fgcloud import signals
 
     signals.install_signal_handlers()
     export.flat_inputs = lambda prepared, stages: {"x": np.zeros(1, np.float32)}

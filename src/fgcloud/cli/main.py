@@ -29,7 +29,7 @@ from fgcloud.evaluation.protocols import ProtocolName
 from fgcloud.models.pretrained import DEFAULT as DEFAULT_MODEL
 from fgcloud.models.pretrained import PRETRAINED
 from fgcloud.runner.report import strict_json
-from fgcloud.runner.signals import Interrupted, install_signal_handlers, stop_signal
+from fgcloud.signals import Interrupted, install_signal_handlers, stop_signal
 
 
 def _flag_type(self, ctx):
@@ -1164,7 +1164,7 @@ def main() -> None:
 
 def _interrupted(signum: int, name: str) -> None:
     """One line for a run stopped by a signal, saying what it left, and exit 128 + signal."""
-    from fgcloud.runner import signals
+    from fgcloud import signals
 
     done = signals.files_committed
     say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before it, "

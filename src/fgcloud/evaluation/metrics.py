@@ -47,7 +47,7 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
     ``ground`` the model's SMRF parameters (feature sets with the height above the DTM).
     """
     from fgcloud.inference.predict import Predictor, predict_tiles
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.workdir import WorkFolder
     from fgcloud.tiling.tiled import TiledCloud
 
     n = len(class_map.names)

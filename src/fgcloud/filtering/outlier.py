@@ -27,7 +27,7 @@ from numba import njit, prange
 
 from fgcloud.choices import Statistic, values
 from fgcloud.errors import OptionError
-from fgcloud.runner.signals import native
+from fgcloud.signals import native
 from fgcloud.spatial.gridsearch import floor_origin, radius_stats, search_coords
 
 #: codes of ``classify``

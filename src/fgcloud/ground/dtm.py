@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit, prange
 
 from fgcloud.errors import OptionError
-from fgcloud.runner.signals import native
+from fgcloud.signals import native
 
 #: the raster's cells at most (40 MB per float32 raster; SMRF holds about six float64 ones): a cloud of
 #: more than 10 km2 at 1 m gets coarser cells (reported)

@@ -89,7 +89,7 @@ class OnnxNetwork:
     def logits(self, prepared) -> np.ndarray:
         """(N0, C) float32 logits of a prepared tile; a graph that fails or returns anything else is an error."""
         from fgcloud.models.export import flat_inputs
-        from fgcloud.runner.signals import interruptible
+        from fgcloud.signals import interruptible
 
         options = onnxruntime().RunOptions()
         try:

@@ -91,7 +91,7 @@ class CopcSink:
     def __init__(self, dest: BinaryIO, out, tmp_dir: str | None = None) -> None:
         """``out``: the output's ``OutputHeader`` (the input's raw layout, laspy header, added dimensions)."""
         from fgcloud.io.laswriter import extra_bytes_vlrs
-        from fgcloud.runner.workdir import WorkFolder
+        from fgcloud.workdir import WorkFolder
 
         header = out.header
         self._format = copc_point_format(header.point_format)  # refuses waveform formats before any work

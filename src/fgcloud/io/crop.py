@@ -220,7 +220,7 @@ def crop_cloud(cloud, crop: Crop, tmp_dir: str | None = None):
     from fgcloud.io.laswriter import LasSink
     from fgcloud.io.reader import open_cloud
     from fgcloud.io.writer import naming_write_errors, output_header
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.workdir import WorkFolder
     from fgcloud.tiling.engine import convert_records
 
     file_epsg = cloud.crs.epsg

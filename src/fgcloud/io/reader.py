@@ -27,7 +27,7 @@ from fgcloud.errors import InputError
 from fgcloud.io.crs import CrsInfo, crs_info, crs_warnings
 from fgcloud.io.layout import Layout, layout_from_laspy, read_layout
 from fgcloud.io.ply import read_ply
-from fgcloud.runner.signals import Interrupted, stop_signal
+from fgcloud.signals import Interrupted, stop_signal
 
 STDIO = "-"
 DEFAULT_CHUNK = 1_000_000
@@ -196,7 +196,7 @@ def _stdin_to_temp(tmp_dir: str | None = None):
     The first bytes are checked before the copy: ``fgcloud stats - < /dev/zero`` must not fill the
     disk before it says that this is not a point cloud.
     """
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.workdir import WorkFolder
 
     head = sys.stdin.buffer.read(4)
     if not head:

@@ -135,7 +135,7 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
     metres = crs.metres_per_unit
     occupied = _OccupiedCells(np.asarray(h.mins), np.asarray(h.maxs), 1.0 / metres) if metres else None
     n = 0
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.workdir import WorkFolder
 
     with WorkFolder() as tmp:
         dup = _Duplicates(Path(tmp), cloud.point_count) if duplicates else None

@@ -388,7 +388,7 @@ class OutputSet:
                 item.tmp.unlink(missing_ok=True)
 
     def _commit(self) -> None:
-        from fgcloud.runner.signals import finishing
+        from fgcloud.signals import finishing
 
         finishing()  # the run is done: a Ctrl-C now must not leave half of the outputs committed
         done: list[str] = []

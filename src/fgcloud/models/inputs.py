@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fgcloud.runner.signals import native
+from fgcloud.signals import native
 from fgcloud.sampling.chain import build_chain
 
 FEATURES = ("intensity", "return_ratio", "num_returns", "hag", "z")

@@ -374,8 +374,8 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
     from fgcloud.io import provenance
     from fgcloud.io.writer import check_target
     from fgcloud.runner.executor import LocalExecutor
-    from fgcloud.runner.signals import committed, more_work
-    from fgcloud.runner.workdir import WorkFolder
+    from fgcloud.signals import committed, more_work
+    from fgcloud.workdir import WorkFolder
 
     executor = executor or LocalExecutor()
     out_dir = Path(folder)

@@ -67,7 +67,7 @@ class DaskExecutor:
             # dask-scratch-space/ in the temp folder, stays behind)
             import dask
 
-            from fgcloud.runner.workdir import WorkFolder
+            from fgcloud.workdir import WorkFolder
 
             self._scratch = WorkFolder()
             scratch = str(self._scratch.__enter__())

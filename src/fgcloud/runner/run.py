@@ -20,7 +20,7 @@ from fgcloud.errors import OptionError
 from fgcloud.io.reader import PointCloud
 from fgcloud.io.writer import OutputSet, Target, check_outputs
 from fgcloud.runner.report import strict_json
-from fgcloud.runner.workdir import WorkFolder
+from fgcloud.workdir import WorkFolder
 
 
 class Run:

@@ -37,7 +37,7 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from fgcloud.runner.signals import checkpoint, native
+from fgcloud.signals import checkpoint, native
 from fgcloud.spatial._llvm import LANES, bits_f32, f32_bits, scan_insert
 from fgcloud.spatial.distinct import distinct_rows
 
@@ -587,7 +587,7 @@ def _columns(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return xyz[:, 0], xyz[:, 1], xyz[:, 2]
 
 #: queries per kernel call: from BLOCK_MIN, doubled while a call takes under half of BLOCK_S seconds and halved
-#: above it, so that a stop signal waits for about BLOCK_S at most (``fgcloud.runner.signals.checkpoint``) while a
+#: above it, so that a stop signal waits for about BLOCK_S at most (``fgcloud.signals.checkpoint``) while a
 #: parallel kernel's launch (15 ms on a loaded machine) stays a small part of the work
 BLOCK_MIN = 4096
 BLOCK_MAX = 1 << 20

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from fgcloud.runner.signals import checkpoint, native_section
+from fgcloud.signals import checkpoint, native_section
 from fgcloud.spatial.distinct import distinct_rows, members
 
 #: queries per pykdtree call: a stop signal waits for one block at most
