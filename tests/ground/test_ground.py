@@ -82,7 +82,7 @@ def test_smrf_finds_a_building_on_a_slope():
     box = (ii >= 35) & (ii < 65) & (jj >= 35) & (jj < 65)
     zmin[box] += 8.0
     zmin[3, 3] = -20.0  # a low outlier
-    dtm, objects = smrf(zmin, cell, GroundConfig())
+    dtm, objects, _ = smrf(zmin, cell, GroundConfig())
     assert objects[box].mean() > 0.95 and objects[~box & (ii > 5)].mean() < 0.01
     np.testing.assert_allclose(dtm[box], terrain[box], atol=0.5)
     assert dtm[3, 3] > -1.0

@@ -17,8 +17,10 @@
 3. **Progressive opening** with square windows of radius 1 .. ``window / cell`` cells: a cell whose
    surface drops by more than ``slope * radius * cell`` metres when the window grows is an object
    (building, tree), not ground.
-4. **The DTM** is the minimum surface without the object cells, filled again as in 2.
-5. **Points**: a point is ground when it lies within ``threshold + scalar * local slope`` metres of
+4. **Roofs wider than the window** (``ground/plateaus.py``): regions of the minimum surface that are smooth
+   inside and step down nearly all round their outline are objects too; the opening cannot see them.
+5. **The DTM** is the minimum surface without the object cells, filled again as in 2.
+6. **Points**: a point is ground when it lies within ``threshold + scalar * local slope`` metres of
    the DTM (bilinear at the point); its height above ground is ``z - DTM``.
 
 The raster covers the whole cloud, so a point's height and class do not depend on the tiling at
@@ -35,6 +37,7 @@ import numpy as np
 from numba import njit, prange
 
 from fgcloud.errors import OptionError
+from fgcloud.ground.plateaus import elevated_plateaus
 from fgcloud.signals import native
 
 #: the raster's cells at most (40 MB per float32 raster; SMRF holds about six float64 ones): a cloud of
@@ -58,6 +61,7 @@ class GroundConfig:
     threshold : elevation threshold in metres for a point to be ground.
     scalar : extra threshold in metres per unit of local DTM slope.
     low_noise : a cell this many metres below its 3 x 3 median is a low outlier, not terrain.
+    plateaus : drop elevated plateaus bounded by step edges (roofs wider than the window) from the ground.
     """
 
     cell: float | None = None
@@ -66,6 +70,7 @@ class GroundConfig:
     threshold: float = 0.5
     scalar: float = 1.25
     low_noise: float = 2.0
+    plateaus: bool = True
 
     def __post_init__(self) -> None:
         if self.cell is not None and not (self.cell > 0 and math.isfinite(self.cell)):
@@ -119,6 +124,7 @@ class Dtm:
     z: np.ndarray  # (nx, ny) float32, every cell filled
     slope: np.ndarray  # (nx, ny) float32, |gradient| (rise over run)
     objects: int = 0  # cells found to be objects
+    plateaus: int = 0  # of which in roofs wider than the window (``ground/plateaus.py``)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -305,8 +311,9 @@ def _median3(zmin: np.ndarray, rows: int = 256) -> np.ndarray:
     return out
 
 
-def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The DTM of a minimum surface (NaN = empty cell) and its object mask (see the module docstring)."""
+def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The DTM of a minimum surface (NaN = empty cell), its object mask and, of those, the cells of roofs
+    wider than the window (see the module docstring). Shapes (nx, ny): float32, bool, bool."""
     from scipy import ndimage
 
     surface = zmin.astype(np.float64)
@@ -324,8 +331,13 @@ def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, 
         opening = ndimage.maximum_filter(erosion, size=2 * radius + 1, mode="nearest")
         objects |= (last - opening) > cfg.slope * radius * cell
         last = opening
+    plateaus = (elevated_plateaus(np.where(objects, np.nan, surface), cell, radius_max) if cfg.plateaus
+                else np.zeros_like(objects))
+    if not (np.isfinite(surface) & ~objects & ~plateaus).any():
+        plateaus[:] = False  # no terrain would be left to fill from: the file is one roof or one plateau
+    objects |= plateaus
     ground = np.where(objects | ~np.isfinite(surface), np.nan, surface)
-    return fill_empty(ground), objects
+    return fill_empty(ground), objects, plateaus
 
 
 def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig) -> Dtm:
@@ -333,10 +345,10 @@ def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig) -> Dtm:
     each cell's lowest points (``RasterGrid.empty(LOWEST)``: the supported minimum)."""
     if zmin.ndim == 3:
         zmin = supported_minimum(zmin)
-    z, objects = smrf(np.where(np.isfinite(zmin), zmin, np.nan), grid.cell, cfg)
+    z, objects, plateaus = smrf(np.where(np.isfinite(zmin), zmin, np.nan), grid.cell, cfg)
     gx, gy = np.gradient(z.astype(np.float64), grid.cell) if min(z.shape) > 1 else (np.zeros_like(z),) * 2
     slope = np.hypot(gx, gy).astype(np.float32)
-    return Dtm(grid.x0, grid.y0, grid.cell, z.astype(np.float32), slope, int(objects.sum()))
+    return Dtm(grid.x0, grid.y0, grid.cell, z.astype(np.float32), slope, int(objects.sum()), int(plateaus.sum()))
 
 
 def dtm_of_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, cfg: GroundConfig,

@@ -52,6 +52,7 @@ class GroundReport:
     cell: float = 0.0
     raster: list = field(default_factory=list)
     object_cells: int = 0
+    plateau_cells: int = 0  # of the object cells, those of roofs wider than the window (ground/plateaus.py)
     density_per_m2: float = 0.0
     config: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
@@ -117,6 +118,7 @@ class GroundStage(Stage):
         self.rep.density_per_m2 = ctx.tiled.surface_density()
         self.dtm = cloud_dtm(ctx.tiled, self.cfg, ctx.progress)
         self.rep.cell, self.rep.raster, self.rep.object_cells = self.dtm.cell, list(self.dtm.shape), self.dtm.objects
+        self.rep.plateau_cells = self.dtm.plateaus
         self.rep.points = ctx.tiled.n_points
         ctx.time("dtm", t)
 
