@@ -134,8 +134,20 @@ AS_ASPRS: dict[str, dict[int, int]] = {
 
 def class_sources() -> dict[str, dict[int, str]]:
     """Every class source: the survey ones above, then the benchmark datasets that ``fgcloud convert`` writes
-    (``fgcloud.convert.tables``: semantickitti, s3dis, ...), imported only when asked for."""
-    from fgcloud.convert.tables import source_codes
+    (``fgcloud.datasets``: semantickitti, s3dis, ...), imported only when asked for."""
+    from fgcloud.datasets import source_codes
 
     return {**SOURCE_CODES, **source_codes()}
 
+
+def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
+    """Class codes from an option's comma-separated text (``"2,6"``); () for none."""
+    if not text:
+        return ()
+    try:
+        out = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise OptionError(f"{option} must be comma-separated class codes (got {text!r})") from None
+    if any(not 0 <= c <= 255 for c in out):
+        raise OptionError(f"{option} codes must be 0-255 (got {text!r})")
+    return out

@@ -229,8 +229,8 @@ def test_a_ctrl_c_outside_the_command_body_still_gets_its_line(monkeypatch, caps
     """Typer turns a KeyboardInterrupt raised outside the command's body (here: as the command's context
     closes, as when Ctrl-C lands just after a catalog's last file) into a silent exit 130. CI caught the
     catalog test above getting exit 130 and an empty stderr."""
-    from fgcloud.cli import main as cli
     from fgcloud import signals
+    from fgcloud.cli import main as cli
 
     toy = typer.Typer()
 

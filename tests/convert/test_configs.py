@@ -12,7 +12,7 @@ import tomllib
 from typer.testing import CliRunner
 
 from fgcloud.convert import convert
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.models.fgnet import MODELS
 from fgcloud.training.trainer import TrainConfig, load_config
 from tests.conftest import REPO, shared

@@ -10,7 +10,7 @@ import pytest
 
 from fgcloud.convert import convert
 from fgcloud.convert.kitti import SCALE, find
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import InputError
 from tests.conftest import shared
 from tests.convert.util import leftovers, xyz

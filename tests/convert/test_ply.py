@@ -8,7 +8,7 @@ import plyfile
 import pytest
 
 from fgcloud.convert import convert
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from tests.convert.util import leftovers, xyz
 
 

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import OptionError, RegistryError
 from fgcloud.evaluation.protocols import PROTOCOLS, apply, protocol, score
 from tests.conftest import shared

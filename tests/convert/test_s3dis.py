@@ -8,7 +8,7 @@ import pytest
 
 from fgcloud.convert import convert
 from fgcloud.convert.s3dis import find
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import InputError, OptionError
 from tests.convert.util import leftovers, xyz
 

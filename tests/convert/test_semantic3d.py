@@ -10,8 +10,8 @@ import pytest
 
 from fgcloud.convert import convert
 from fgcloud.convert.semantic3d import find
-from fgcloud.convert.tables import table
 from fgcloud.convert.text import TextColumns
+from fgcloud.datasets import table
 from fgcloud.errors import InputError
 from tests.convert.util import leftovers, xyz
 

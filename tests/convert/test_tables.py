@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from fgcloud.classes import ClassMap
-from fgcloud.convert.tables import TABLES, source_codes, table
+from fgcloud.datasets import TABLES, source_codes, table
 from fgcloud.errors import RegistryError
 from tests.conftest import REPO
 

@@ -217,8 +217,8 @@ def test_blocks_of_rows_at_inference_give_the_same_bits(sample):
     with the shipped weights on a real tile."""
     from fgcloud.inference.segment import SegmentRun, load_predictor
     from fgcloud.io import open_cloud
-    from fgcloud.workdir import WorkFolder
     from fgcloud.tiling.tiled import TiledCloud
+    from fgcloud.workdir import WorkFolder
 
     predictor = load_predictor(SegmentRun(device="cpu", compile="off"))[0]
     convs = [m for m in predictor.model.modules() if isinstance(m, FGConv)]

@@ -21,13 +21,13 @@ def _v2(block, scale):
 def test_v2_features_of_core_points_do_not_depend_on_the_tiling(tmp_path):
     cloud = open_cloud(SAMPLE)
     with TiledCloud.build([cloud], workdir_for(tmp_path), tile_points=10_000_000, halo=10.0) as whole:
-        scale = whole.intensity_scale()
+        scale = intensity_scale(histogram=whole.intensity_histogram)
         core, _ = whole.tiles[0].load()
         ref = np.empty((whole.n_points, len(FEATURE_SETS["v2"])), np.float32)
         ref[core["index"]] = _v2(core, scale)
     with TiledCloud.build([cloud], workdir_for(tmp_path), tile_points=7_001, halo=10.0) as tiled:
         assert len(tiled.tiles) > 3
-        assert tiled.intensity_scale() == scale
+        assert intensity_scale(histogram=tiled.intensity_histogram) == scale
         same = total = 0
         for tile in tiled.tiles:
             core, halo = tile.load()

@@ -13,8 +13,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from fgcloud._threads import split
 from fgcloud import signals
+from fgcloud._threads import split
 from fgcloud.spatial import gridsearch
 from tests.conftest import REPO
 

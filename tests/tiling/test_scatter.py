@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fgcloud import columns
 from fgcloud.tiling import engine
 from fgcloud.tiling.engine import PointColumns, gather, scatter
 
@@ -45,7 +46,7 @@ def test_scatter_and_gather_equal_fancy_indexing(tmp_path, monkeypatch, window):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/smaps (Linux)")
 def test_scatter_keeps_a_column_resident_set_within_a_window(tmp_path, monkeypatch):
     # 10^7 float64 = 80 MB; a scattered tile of 5*10^5 points touches nearly every page with plain indexing
-    monkeypatch.setattr(engine, "SCATTER_WINDOW_BYTES", 4 << 20)
+    monkeypatch.setattr(columns, "SCATTER_WINDOW_BYTES", 4 << 20)
     n = 10_000_000
     cols = PointColumns(tmp_path, n)
     col = cols.add("mean", np.float64)
@@ -53,14 +54,14 @@ def test_scatter_keeps_a_column_resident_set_within_a_window(tmp_path, monkeypat
     values = np.ones(len(index))
     path = tmp_path / "column_mean.bin"
     peak = 0
-    real_release = engine.release_range
+    real_release = columns.release_range
 
     def watched(array, lo, hi):  # the column's resident set just before each window is released
         nonlocal peak
         peak = max(peak, resident_kb(path))
         real_release(array, lo, hi)
 
-    monkeypatch.setattr(engine, "release_range", watched)
+    monkeypatch.setattr(columns, "release_range", watched)
     scatter(index, (col, values))
     # one window (4 MB) and its edges: the page cache may hold file pages in folios of up to 2 MB
     assert 0 < peak <= 4096 + 2 * 2048, peak

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from fgcloud.convert.tables import Dataset
+from fgcloud.datasets import Dataset
 
 
 def convert_cmd(

@@ -7,7 +7,7 @@ the ``Source`` interface (``source.py``); one writer for all (``points.py``). La
 docs/datasets.md.
 """
 
-from fgcloud.convert.tables import TABLES, Dataset, DatasetTable, table
+from fgcloud.datasets import TABLES, Dataset, DatasetTable, table
 
 __all__ = ["TABLES", "ConvertReport", "Dataset", "DatasetTable", "convert", "plan", "table"]
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from fgcloud.convert.points import Chunk, IntensityMap, Schema
 from fgcloud.convert.source import optional_labels
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import InputError
 from fgcloud.io.laswriter import AddedDimension
 

@@ -29,7 +29,7 @@ import laspy
 import numpy as np
 
 from fgcloud.convert.points import Chunk, IntensityMap, Schema, intensity_map, u16_rgb
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import InputError
 from fgcloud.io.laswriter import AddedDimension
 from fgcloud.io.ply import _parse as parse_ply

@@ -28,7 +28,7 @@ import laspy
 import numpy as np
 
 from fgcloud import __version__
-from fgcloud.convert.tables import NEVER_CLASSIFIED, DatasetTable
+from fgcloud.datasets import NEVER_CLASSIFIED, DatasetTable
 from fgcloud.errors import InputError
 from fgcloud.io.laswriter import AddedDimension
 from fgcloud.io.layout import MAX_COORDINATE, layout_from_laspy

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from fgcloud.convert.points import file_date, write_las
 from fgcloud.convert.source import Source, finders
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import FgcloudError, InputError, OptionError
 from fgcloud.io.writer import check_distinct, check_target
 

@@ -22,8 +22,8 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from fgcloud.convert.points import Chunk, Schema, u16_rgb
-from fgcloud.convert.tables import table
 from fgcloud.convert.text import TextColumns
+from fgcloud.datasets import table
 from fgcloud.errors import InputError, OptionError
 
 #: 0.1 mm: the text holds millimetres (three decimals), kept exactly

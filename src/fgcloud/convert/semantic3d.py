@@ -19,8 +19,8 @@ import numpy as np
 
 from fgcloud.convert.points import Chunk, IntensityMap, Schema, u16_rgb
 from fgcloud.convert.source import optional_labels
-from fgcloud.convert.tables import table
 from fgcloud.convert.text import TextColumns
+from fgcloud.datasets import table
 from fgcloud.errors import InputError
 
 SCALE = 1e-4

@@ -47,8 +47,8 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
     ``ground`` the model's SMRF parameters (feature sets with the height above the DTM).
     """
     from fgcloud.inference.predict import Predictor, predict_tiles
-    from fgcloud.workdir import WorkFolder
     from fgcloud.tiling.tiled import TiledCloud
+    from fgcloud.workdir import WorkFolder
 
     n = len(class_map.names)
     cm = np.zeros((n, n), dtype=np.int64)

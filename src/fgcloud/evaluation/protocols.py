@@ -1,6 +1,6 @@
 """The benchmarks' evaluation rules, as data and one function.
 
-A :class:`Protocol` names the dataset (its class table in ``fgcloud.convert.tables``, which is also the
+A :class:`Protocol` names the dataset (its class table in ``fgcloud.datasets``, which is also the
 class source files are read with), the classes its score averages over, the metrics it reports and the
 split it is scored on. :func:`score` applies it to a confusion matrix (rows truth, columns prediction,
 over a model's class names, as ``evaluate_clouds`` returns it):
@@ -24,14 +24,14 @@ from enum import Enum
 
 import numpy as np
 
-from fgcloud.convert.tables import table
+from fgcloud.datasets import table
 from fgcloud.errors import OptionError, RegistryError
 
 
 @dataclass(frozen=True)
 class Protocol:
     name: str
-    dataset: str  # table in fgcloud.convert.tables, and class source of the files
+    dataset: str  # table in fgcloud.datasets, and class source of the files
     metrics: tuple[str, ...]  # the first is the benchmark's headline number
     split: str  # what is scored (files below the documented dataset root)
     reference: str

@@ -19,7 +19,7 @@ import numpy as np
 
 from fgcloud.classes import DEFAULT_CLASS_MAP, ClassMap  # noqa: F401 - re-exported
 from fgcloud.errors import InputError, OptionError
-from fgcloud.models.inputs import Prepared, prepare
+from fgcloud.models.inputs import Prepared, intensity_scale, prepare
 from fgcloud.tiling.tiled import Tile
 
 
@@ -43,7 +43,7 @@ class Predictor:
     device: str = "cpu"
     seed: int = 0
     timings: dict = field(default_factory=lambda: {"prepare": 0.0, "network": 0.0})
-    #: the file's intensity scale (``TiledCloud.intensity_scale``) for feature set v2
+    #: the file's intensity scale (``models.inputs.intensity_scale`` of its histogram) for feature set v2
     intensity_scale: float | None = None
     #: run consecutive tiles as one batch up to this many points (0: one tile at a time); what a
     #: GPU wants (``default_batch_points``), and the same probabilities as tile by tile
@@ -60,7 +60,7 @@ class Predictor:
     def attach(self, tiled, progress=None) -> float:
         """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
         features use one. Returns the seconds the DTM took."""
-        self.intensity_scale = tiled.intensity_scale()
+        self.intensity_scale = intensity_scale(histogram=tiled.intensity_histogram)  # of every decoded point
         self.source = ", ".join(c.name for c in tiled.clouds)
         self.dtm = None
         if not self.needs_dtm:

@@ -219,9 +219,8 @@ def crop_cloud(cloud, crop: Crop, tmp_dir: str | None = None):
     named, formatted and identified as ``cloud``. The copy's work folder goes with it (``close``)."""
     from fgcloud.io.laswriter import LasSink
     from fgcloud.io.reader import open_cloud
-    from fgcloud.io.writer import naming_write_errors, output_header
+    from fgcloud.io.writer import convert_records, naming_write_errors, output_header
     from fgcloud.workdir import WorkFolder
-    from fgcloud.tiling.engine import convert_records
 
     file_epsg = cloud.crs.epsg
     if crop.polygon_epsg is not None and file_epsg is not None and crop.polygon_epsg != file_epsg:

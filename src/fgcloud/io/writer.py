@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import BinaryIO, Protocol
 
 import laspy
+import numpy as np
 
 from fgcloud.errors import InputError, OptionError, OutputError
 from fgcloud.io.laswriter import AddedDimension, LasSink
@@ -440,3 +441,17 @@ def write_cloud(target: str | Path, out: OutputHeader, fmt: str, force: bool = F
     """Open one atomic point writer on ``target``; the file appears only if the block succeeds."""
     with OutputSet(force) as outputs:
         yield outputs.open(target, out, fmt)
+
+
+def convert_records(points: laspy.ScaleAwarePointRecord, header: OutputHeader) -> laspy.ScaleAwarePointRecord:
+    """The same points in ``header``'s point format: every input byte kept as the record's prefix,
+    the added dimensions (zero) after it."""
+    pf = header.point_format
+    if points.point_format == pf:
+        return points
+    out = laspy.ScaleAwarePointRecord.zeros(len(points), point_format=pf, scales=header.header.scales,
+                                            offsets=header.header.offsets)
+    width = points.array.dtype.itemsize
+    out.array.view(np.uint8).reshape(len(points), -1)[:, :width] = \
+        np.ascontiguousarray(points.array).view(np.uint8).reshape(len(points), width)
+    return out

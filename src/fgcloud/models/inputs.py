@@ -35,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fgcloud.signals import native
 from fgcloud.sampling.chain import build_chain
+from fgcloud.signals import native
 
 FEATURES = ("intensity", "return_ratio", "num_returns", "hag", "z")
 FEATURE_SETS = {

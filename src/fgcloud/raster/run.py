@@ -94,7 +94,7 @@ def check_raster_target(output: str, clouds, report: str | None, force: bool) ->
 
 def _crs_of(clouds: list[PointCloud]):
     """The inputs' common CRS (catalog rule: one for all) as (pyproj CRS or None, metres per x/y unit, per z unit)."""
-    from fgcloud.runner.catalog import index
+    from fgcloud.tiling.index import index
 
     index(clouds)  # refuses files of different CRS or units
     info = clouds[0].crs

@@ -36,52 +36,10 @@ import numpy as np
 from fgcloud.errors import OptionError
 from fgcloud.io.reader import PointCloud
 from fgcloud.runner.report import strict_json
-from fgcloud.tiling.tiled import BLOCK_DTYPE, Progress, metric_factors, to_block
+from fgcloud.tiling.index import Entry, crs_key, index  # noqa: F401 (the catalog's index, re-exported)
+from fgcloud.tiling.tiled import BLOCK_DTYPE, Progress, to_block
 
 MANIFEST = ".fgcloud-manifest.json"
-
-
-@dataclass(frozen=True)
-class Entry:
-    """One file of a catalog: where its points lie (metres) and how its coordinates are measured."""
-
-    name: str
-    lo: tuple[float, float]
-    hi: tuple[float, float]
-    points: int
-    factors: tuple[float, float]
-
-    def gap(self, other: Entry) -> float:
-        """Distance in xy between the two files' boxes (0 when they touch or overlap)."""
-        dx = max(other.lo[0] - self.hi[0], self.lo[0] - other.hi[0], 0.0)
-        dy = max(other.lo[1] - self.hi[1], self.lo[1] - other.hi[1], 0.0)
-        return math.hypot(dx, dy)
-
-    @property
-    def area(self) -> float:
-        return max((self.hi[0] - self.lo[0]) * (self.hi[1] - self.lo[1]), 1.0)
-
-
-def crs_key(cloud: PointCloud) -> tuple:
-    crs = cloud.crs
-    return (crs.epsg, crs.name, crs.metres_per_unit, crs.z_metres_per_unit)
-
-
-def index(clouds: Sequence[PointCloud]) -> list[Entry]:
-    """The catalog's index; refuses files that cannot be neighbours (another CRS or unit)."""
-    entries = []
-    for c in clouds:
-        f = metric_factors(c)
-        lo = np.asarray(c.header.mins[:2], float) * f[0]
-        hi = np.asarray(c.header.maxs[:2], float) * f[0]
-        entries.append(Entry(c.name, (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])), c.point_count, f))
-    first = clouds[0]
-    for c in clouds[1:]:
-        if crs_key(c) != crs_key(first):
-            raise OptionError(f"{c.name}: its CRS ({c.crs.name or 'none'}, {c.crs.unit or 'unit unknown'}) differs from "
-                              f"{first.name}'s ({first.crs.name or 'none'}, {first.crs.unit or 'unit unknown'}); a "
-                              "catalog's files must share one: run them separately or reproject")
-    return entries
 
 
 def check_names(clouds: Sequence[PointCloud], folder: str) -> list[str]:

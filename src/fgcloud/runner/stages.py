@@ -7,6 +7,7 @@ options (and defaults, and checks) of its command.
 
 from __future__ import annotations
 
+from fgcloud.classes import parse_codes as codes
 from fgcloud.errors import OptionError
 from fgcloud.limits import check as check_ranges
 
@@ -14,18 +15,6 @@ from fgcloud.limits import check as check_ranges
 def _v(value):
     """An Enum option's value, or the value itself (``fgcloud run`` parses options to strings)."""
     return getattr(value, "value", value)
-
-
-def codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
-    if not text:
-        return ()
-    try:
-        out = tuple(int(c) for c in text.split(",") if c.strip())
-    except ValueError:
-        raise OptionError(f"{option} must be comma-separated class codes (got {text!r})") from None
-    if any(not 0 <= c <= 255 for c in out):
-        raise OptionError(f"{option} codes must be 0-255 (got {text!r})")
-    return out
 
 
 def filter_config(p: dict):

@@ -34,8 +34,8 @@ import numpy as np
 from numba import njit
 
 from fgcloud.errors import OptionError
-from fgcloud.signals import native
 from fgcloud.sampling.core import fps_indices, gumbel, hash_uniform, select_top
+from fgcloud.signals import native
 from fgcloud.spatial.gridknn import knn_self
 from fgcloud.spatial.knn import knn
 

@@ -80,7 +80,7 @@ def top_m_threshold(keys: np.ndarray, m: int, chunk: int = 1 << 20, bins: int = 
     ``keys`` may be a disk-backed array larger than RAM: two streaming passes (a histogram, then
     the keys of the one bin holding the m-th largest) need memory for one bin only.
     """
-    from fgcloud.tiling.engine import release_pages
+    from fgcloud.columns import release_pages
 
     n = len(keys)
     if m >= n:

@@ -434,12 +434,6 @@ class TiledCloud:
             raise OptionError(f"{self.workdir}: tiling needs {_gb(need)} of spill here and {_gb(free)} "
                               "are free: give --tmp-dir a folder on a larger disk")
 
-    def intensity_scale(self) -> float:
-        """95th percentile + 1 of the intensities of every decoded point (feature scaling)."""
-        from fgcloud.models.inputs import intensity_scale
-
-        return intensity_scale(histogram=self.intensity_histogram)
-
     def surface_density(self) -> float:
         """Points per m² over the occupied part of the cloud, from the histogram (``histogram_density``).
         Deterministic: depends on the inputs only, never on the tiling."""

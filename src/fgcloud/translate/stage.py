@@ -117,7 +117,7 @@ class TranslateStage(Stage):
 
 def translate_config(p: dict) -> TranslateConfig:
     """``translate``'s options (the command's, or a catalog job's) as its config."""
-    from fgcloud.runner.stages import codes
+    from fgcloud.classes import parse_codes as codes
 
     selection = Selection(keep_classes=codes(p.get("keep_classes")),
                           drop_classes=codes(p.get("drop_classes"), "--drop-classes"),
