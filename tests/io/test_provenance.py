@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from fgcloud import __version__
 from fgcloud.cli.main import app
 from fgcloud.io import provenance
-from tests.conftest import shared
+from tests.conftest import SAMPLE, shared
 from tests.lasraw import read_raw
 
 runner = CliRunner()
@@ -84,6 +84,15 @@ def test_segment_names_the_model_and_the_weights_digest(tmp_path, tiny_weights):
     assert st["generating_software"] == f"fgcloud {__version__}"
     text = invoke("stats", "--no-duplicates", tmp_path / "s.laz")
     assert "fgcloud " + __version__ in text.stdout
+
+
+def test_segment_with_the_default_model_records_its_name(tmp_path):
+    from fgcloud.models.pretrained import DEFAULT
+
+    res = invoke("segment", "-q", SAMPLE, "-o", tmp_path / "s.laz", "--device", "cpu")
+    assert res.exit_code == 0, res.output
+    (rec,) = fgcloud_vlrs(read_raw(tmp_path / "s.laz"))
+    assert rec["model"] == DEFAULT and len(rec["weights_sha256"]) == 64
 
 
 def test_stats_of_a_file_fgcloud_did_not_write_has_no_provenance():

@@ -94,10 +94,8 @@ def _models() -> dict:
     for stage in _STAGES.get():
         if getattr(stage, "name", "") != "segment" or not getattr(stage, "weights", ""):
             continue
-        from fgcloud.models.pretrained import DEFAULT
-
-        given = stage.run_opts.weights
-        out = {"model": given or DEFAULT}
+        # the name the user gave, or the shipped weights' name (their file is NAME.pt in the package)
+        out = {"model": stage.run_opts.weights or Path(stage.weights).stem}
         with contextlib.suppress(OSError):
             out["weights_sha256"] = sha256_of(stage.weights)
         return out
