@@ -31,17 +31,18 @@ def metres(las: laspy.LasData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(las.x, float), np.asarray(las.y, float), np.asarray(las.z, float)
 
 
-def flat_roof(las: laspy.LasData, side: float = 150.0, rise: float = 20.0, seed: int = 0) -> np.ndarray:
-    """Put a flat roof ``side`` metres square at the tile's centre, ``rise`` metres above its ground, in place:
-    the points inside the square move to random places on the roof (the tile's own density), class 6, one return
-    each. Returns the roof's points. (n,) bool."""
+def flat_roof(las: laspy.LasData, side: float = 150.0, rise: float = 20.0, seed: int = 0,
+              at_edge: bool = False) -> np.ndarray:
+    """Put a flat roof ``side`` metres square at the tile's centre (or centred on its west edge: half of it
+    cut off), ``rise`` metres above its ground, in place: the points inside the square move to random places on
+    the roof (the tile's own density), class 6, one return each. Returns the roof's points. (n,) bool."""
     x, y, z = metres(las)
-    cx, cy = (x.min() + x.max()) / 2, (y.min() + y.max()) / 2
+    cx, cy = (x.min() if at_edge else (x.min() + x.max()) / 2), (y.min() + y.max()) / 2
     roof = (np.abs(x - cx) < side / 2) & (np.abs(y - cy) < side / 2)
     base = np.median(z[roof & (np.asarray(las.classification) == 2)])
     rng = np.random.default_rng(seed)
     n = int(roof.sum())
-    x[roof] = cx + rng.uniform(-side / 2, side / 2, n)
+    x[roof] = rng.uniform(max(cx - side / 2, x.min()), cx + side / 2, n)
     y[roof] = cy + rng.uniform(-side / 2, side / 2, n)
     z[roof] = base + rise + rng.normal(0.0, 0.03, n)
     las.x, las.y, las.z = x, y, z
@@ -126,19 +127,22 @@ def test_sample_c_roof_is_not_ground(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["plateau_cells"] > 2000
 
 
-@pytest.mark.parametrize("rel", ["als/de/nrw/3dm_32_291_5744_1_nw_potree-merged_sw400m.laz",  # 1 m cells
-                                 "als/ign/extra/test_semis_2023_0300_6802_LA93_IGN69.laz"])  # 3.5 m cells
-def test_a_150_m_roof_in_a_real_tile(rel):
-    """The points of a 150 m square of a real tile moved onto a flat roof 20 m above its ground: no roof point is
-    ground, and the DTM under the roof is the tile's own DTM; without the rule the roof is ground."""
+@pytest.mark.parametrize("rel,at_edge", [("als/de/nrw/3dm_32_291_5744_1_nw_potree-merged_sw400m.laz", False),  # 1 m
+                                         ("als/ign/extra/test_semis_2023_0300_6802_LA93_IGN69.laz", False),  # 3.5 m
+                                         ("als/de/nrw/3dm_32_291_5744_1_nw_potree-merged_sw400m.laz", True)])
+def test_a_150_m_roof_in_a_real_tile(rel, at_edge):
+    """The points of a 150 m square of a real tile moved onto a flat roof 20 m above its ground (or of the half of
+    one that the tile's edge cuts: a third of its outline on the edge): no roof point is ground, and the DTM under
+    the roof is the tile's own DTM; without the rule the roof is ground."""
     las = laspy.read(shared(rel))
     before = dtm(*metres(las))
-    roof = flat_roof(las)
+    roof = flat_roof(las, at_edge=at_edge)
     x, y, z = metres(las)
     after = dtm(x, y, z)
     assert after.is_ground(x[roof], y[roof], z[roof], GroundConfig()).mean() < 0.01
     under = after.at(x[roof], y[roof])[0] - before.at(x[roof], y[roof])[0]
-    assert abs(np.median(under)) < 0.5 and np.percentile(np.abs(under), 95) < 1.5
+    # at the edge the fill has terrain on three sides only (NRW: 95th percentile 1.9 m, 0.6 m in the centre)
+    assert abs(np.median(under)) < 0.5 and np.percentile(np.abs(under), 95) < (2.5 if at_edge else 1.5)
     assert dtm(x, y, z, OFF).is_ground(x[roof], y[roof], z[roof], OFF).mean() > 0.9
 
 
