@@ -12,7 +12,7 @@ import laspy
 import numpy as np
 
 from fgcloud.io import open_cloud
-from fgcloud.sampling.chain import build_chain, isolated_points
+from fgcloud.models.chain import build_chain, isolated_points
 from fgcloud.spatial.gridknn import knn_self
 from tests.conftest import shared
 

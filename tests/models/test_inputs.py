@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fgcloud.io import open_cloud
+from fgcloud.models.chain import knn
 from fgcloud.models.inputs import FEATURE_SETS, intensity_scale, point_features
-from fgcloud.sampling.chain import knn
 from fgcloud.tiling.tiled import TiledCloud, workdir_for
 from tests.conftest import SAMPLE
 

@@ -8,10 +8,10 @@ import pytest
 
 from fgcloud.errors import OptionError
 from fgcloud.io import open_cloud
+from fgcloud.models.chain import build_chain
 from fgcloud.sampling import SampleConfig, run_sample, top_m_threshold
-from fgcloud.sampling.chain import build_chain
-from fgcloud.sampling.core import fps_indices, hash_uniform, local_density, voxel_winners
 from fgcloud.sampling.run import share_out
+from fgcloud.spatial.sampling import fps_indices, hash_uniform, local_density, voxel_winners
 from tests.conftest import FIXTURES, shared
 
 FIXTURE = FIXTURES / "test_noepsg_043500_629205_IGN69.laz"
@@ -61,7 +61,7 @@ def test_ids_keeps_sparse_regions_on_a_real_tile():
     xyz = np.stack([las.x, las.y, las.z], axis=1)
     xyz -= np.floor(xyz.min(axis=0))
     density = local_density(xyz, np.empty((0, 3)), 0.5, 32)
-    from fgcloud.sampling.core import ids_keys, select_top
+    from fgcloud.spatial.sampling import ids_keys, select_top
 
     kept = np.zeros(len(xyz), bool)
     kept[select_top(ids_keys(np.arange(len(xyz)), density, 0), len(xyz) // 4)] = True

@@ -14,12 +14,12 @@ import time
 import numpy as np
 import pytest
 
-from fgcloud.sampling.core import fps_indices
 from fgcloud.spatial import gridsearch
 from fgcloud.spatial import knn as knn_module
 from fgcloud.spatial.distinct import distinct_rows
 from fgcloud.spatial.gridknn import knn_self
 from fgcloud.spatial.knn import knn
+from fgcloud.spatial.sampling import fps_indices
 
 #: seconds a search of N_STACK degenerate points may take (the quadratic searches: minutes)
 GENEROUS_S = 30.0

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from fgcloud.bench.common import default_inputs, load_xyz, peer_status, replicate_xyz
-from fgcloud.sampling.core import fps_indices, ids_keys, local_density, random_keys, select_top, voxel_winners
+from fgcloud.spatial.sampling import fps_indices, ids_keys, local_density, random_keys, select_top, voxel_winners
 
 ROUNDS, FACTOR = 5, 4
 METHODS = ("random", "ids_reuse", "ids", "voxel", "fps", "open3d_voxel", "open3d_fps")

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fgcloud.sampling.chain import build_chain
+from fgcloud.models.chain import build_chain
 from fgcloud.signals import native
 
 FEATURES = ("intensity", "return_ratio", "num_returns", "hag", "z")
@@ -247,7 +247,7 @@ def prepare(block: np.ndarray, stages: int, k: int, ratio: int, labels: np.ndarr
     """
     xyz = np.stack([block["x"], block["y"], block["z"]], axis=1)
     xyz = (xyz - xyz.min(axis=0)).astype(np.float32) if len(xyz) else xyz.astype(np.float32)
-    # points far below the DTM (low noise) are labelled but never context (sampling.chain's docstring)
+    # points far below the DTM (low noise) are labelled but never context (models.chain's docstring)
     below = None if hag is None else np.asarray(hag) < -LOW_NOISE_DEPTH
     chain = build_chain(xyz, ratios=(ratio,) * (stages - 1), k=k, method=method, seed=seed, ids=block["index"],
                         exclude=below)

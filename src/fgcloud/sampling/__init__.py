@@ -1,6 +1,7 @@
 """Point sampling: inverse-density (IDS), random, voxel, FPS; and the network's sampling chain."""
 
-from fgcloud.sampling.core import (
+from fgcloud.sampling.run import METHODS, SampleConfig, SampleReport, run_sample
+from fgcloud.spatial.sampling import (
     fps_indices,
     hash_uniform,
     ids_keys,
@@ -9,7 +10,6 @@ from fgcloud.sampling.core import (
     top_m_threshold,
     voxel_winners,
 )
-from fgcloud.sampling.run import METHODS, SampleConfig, SampleReport, run_sample
 
 __all__ = [
     "METHODS",

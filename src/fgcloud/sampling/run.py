@@ -26,7 +26,7 @@ from fgcloud.choices import Method, values
 from fgcloud.errors import OptionError
 from fgcloud.io import PointCloud
 from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, StageContext, run_pipeline
-from fgcloud.sampling.core import (
+from fgcloud.spatial.sampling import (
     ALL,
     fps_indices,
     ids_keys,

@@ -34,10 +34,10 @@ import numpy as np
 from numba import njit
 
 from fgcloud.errors import OptionError
-from fgcloud.sampling.core import fps_indices, gumbel, hash_uniform, select_top
 from fgcloud.signals import native
 from fgcloud.spatial.gridknn import knn_self
 from fgcloud.spatial.knn import knn
+from fgcloud.spatial.sampling import fps_indices, gumbel, hash_uniform, select_top
 
 CHAIN_METHODS = ("ids", "random", "fps")
 #: a point is isolated when its mean level-0 neighbour distance is this many times the tile's median ...
