@@ -121,26 +121,49 @@ class SegmentReport:
     plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
 
     def stage_dict(self) -> dict:
-        n = max(self.points, 1)
         return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
                 "threads": self.threads,
-                "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
+                "weights": weights_record(self.weights), "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
-                "timings_s": self.timings,
-                "seconds_per_1e5": {k: v / n * 1e5 for k, v in self.timings.items()}}
+                "timings_s": self.timings, "seconds_per_1e5": per_1e5(self.timings, self.points)}
 
     def to_dict(self) -> dict:
         """The JSON report (``--report``)."""
-        n = max(self.points, 1)
-        return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
-                "threads": self.threads,
-                "weights": self.weights, "tile_points": self.tile_points, "halo": self.halo,
-                "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
-                "added_dims": self.added_dims, "warnings": self.warnings, "domain": self.domain,
-                "plausibility": self.plausibility, "timings_s": self.timings,
-                "seconds_per_1e5": {k: v / n * 1e5 for k, v in self.timings.items()},
-                "inputs": self.inputs, "outputs": self.outputs}
+        return {**self.stage_dict(), "warnings": self.warnings, "inputs": self.inputs, "outputs": self.outputs}
+
+
+#: one-off costs of a run, whatever its size: reported in seconds, never scaled per point
+FIXED_COSTS = ("load_model", "compile")
+
+
+def per_1e5(timings: dict, points: int) -> dict:
+    """Seconds per 10^5 points of each timed step but the fixed costs; None for all when there are no points."""
+    return {k: (v / points * 1e5 if points else None) for k, v in timings.items() if k not in FIXED_COSTS}
+
+
+def weights_record(path: str) -> dict:
+    """The report's ``weights``: the model's name, the file's sha256, and its path (relative to the installed
+    package for shipped weights, so that two installs report the same)."""
+    if not path:
+        return {"name": None, "sha256": None, "path": None}
+    from pathlib import Path
+
+    import fgcloud
+    from fgcloud.io.provenance import sha256_of
+
+    file = Path(path)
+    package = Path(fgcloud.__file__).resolve().parent
+    try:
+        shown = str(Path("fgcloud") / file.resolve().relative_to(package))
+    except ValueError:
+        shown = str(path)
+    shipped = next((name for name, m in PRETRAINED.items() if m.path().resolve() == file.resolve()), None)
+    try:
+        digest = sha256_of(file)
+    except OSError:
+        digest = None
+    return {"name": shipped or file.stem, "sha256": digest, "path": shown}
 
 
 def wants_compile(run: SegmentRun, device: str, n_points: int, backend: str = "torch", model=None) -> bool:
@@ -328,9 +351,24 @@ class SegmentStage(Stage):
         if verdict["warning"] is None:
             return
         names = ", ".join(c.name for c in tiled.clouds)
+        verdict["remedy"] = remedy(tiled, self.domain)
+        warning = f"{names}: {verdict['warning']}"
         if self.run_opts.strict:
-            raise ImplausibleLabels(f"{names}: {verdict['warning']}; nothing written (--strict)")
-        tiled.clouds[0].warnings.append(f"{names}: {verdict['warning']}")
+            exc = ImplausibleLabels(f"{warning}; nothing written (--strict)")
+            exc.detail = warning
+            exc.verdict = verdict
+            exc.report = self.refused_report(tiled, warning)
+            raise exc
+        tiled.clouds[0].warnings.append(warning)
+
+    def refused_report(self, tiled: TiledCloud, warning: str) -> dict:
+        """The ``--report`` of a run the collapse guard stopped (``--strict``): no output was written, but
+        what the cloud looked like, the guard's figures and the remedy are what the user needs to act."""
+        self.rep.timings = dict(self.timings)
+        self.rep.added_dims = [d.name for d in self.added_dims()]
+        return {**self.rep.stage_dict(), "written": False, "remedy": self.rep.plausibility.get("remedy"),
+                "warnings": [w for c in tiled.clouds for w in c.warnings] + [warning],
+                "inputs": [c.name for c in tiled.clouds], "outputs": []}
 
     def apply(self, start: int, records, header):
         run, p = self.run_opts, self.run_opts.dim_prefix
