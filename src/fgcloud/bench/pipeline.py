@@ -11,9 +11,13 @@ What each figure includes (N = points of the benchmark input):
 * ``network``: the network's forward pass over every prepared tile (inference mode, autocast on
   CUDA), including the copy to the device and the softmax; excludes ``prepare``.
 * ``write``: encoding N points to LAZ with a new classification.
-* ``total``: ``fgcloud segment`` end to end on the file (read + tile + prepare + network + write,
-  with CPU preparation overlapped with the network), as a user runs it; no filter. ``total_check`` gives
-  the sum of the parts timed apart and says why ``total`` is below it when it is (the overlap).
+* ``total``: the real command end to end, as a user runs it: ``fgcloud run IN -o OUT filter segment``
+  (``segment`` alone when the stages asked for leave out ``filter``) with its defaults, in a fresh
+  interpreter: start and imports, model loading, reading, the filter's rasters and tests, tiling, the
+  ground the model needs, CPU preparation overlapped with the network, the vegetation split, the collapse
+  guard, writing. ``command`` breaks it down by the command's own report (``stages_s``; ``prepare`` and
+  ``network`` are parts of ``segment``, listed in ``within_segment``); ``other_s`` is the rest
+  (interpreter start, imports, option parsing, the checks of the input and output). ``total_check`` compares ``total`` with the sum of the parts timed apart above.
 
 Unit: seconds per 10^5 points for every stage here (the paper's segmentation unit); ``--stage filter`` and
 ``--stage sample`` report seconds per 10^6 points (its filter unit). The JSON says which in ``unit``. A peer
@@ -52,7 +56,8 @@ def total_check(seconds: dict[str, float]) -> dict:
     summed = sum(seconds[k] for k in parts)
     total = seconds["total"]
     if total >= summed:
-        note = f"total includes {', '.join(parts)} and the tiling (+{total - summed:.3f} s beyond their sum)"
+        note = (f"total includes {', '.join(parts)}, and the model load, filter, tiling and ground "
+                f"(+{total - summed:.3f} s beyond their sum)")
     else:
         note = (f"total is {summed - total:.3f} s below the sum of {', '.join(parts)}: preparation runs in worker "
                 "threads while the network computes, so the two overlap")
@@ -67,9 +72,43 @@ def _device_name(device: str) -> str:
     return platform.processor() or platform.machine()
 
 
+#: stage timings of the command that are parts of its ``segment`` timing (the network overlaps preparation)
+WITHIN_SEGMENT = ("prepare", "network")
+
+
+def time_command(src: Path, folder: Path, stage_args: list[str], tile_points: int) -> dict:
+    """One run of the real command, ``fgcloud run SRC -o OUT --tile-points N STAGE_ARGS...``, in a fresh
+    interpreter as a user runs it: its wall time and its report's stage timings; ``other_s`` is the rest
+    (interpreter start, imports, option parsing, the input and output checks)."""
+    import json
+    import subprocess
+    import sys
+
+    report = folder / "command.json"
+    argv = [sys.executable, "-m", "fgcloud", "run", str(src), "-o", str(folder / "command.laz"), "--force", "-q",
+            "--report", str(report), "--tile-points", str(tile_points), *stage_args]
+    t = time.perf_counter()
+    done = subprocess.run(argv, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if done.returncode != 0:
+        from fgcloud.errors import FgcloudError
+
+        lines = done.stderr.strip().splitlines()
+        raise FgcloudError(f"benchmark total: fgcloud run {' '.join(stage_args)} failed: {lines[-1] if lines else '?'}")
+    timings = json.loads(report.read_text())["timings_s"]
+    stages = {k: v for k, v in timings.items() if k != "total"}
+    top = sum(v for k, v in stages.items() if k not in WITHIN_SEGMENT)
+    return {"stages_s": stages, "within_segment": [k for k in WITHIN_SEGMENT if k in stages], "total_s": wall,
+            "other_s": wall - top}
+
+
 def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES, *, weights: str | None = None,
         device: str = "auto", threads: int = 0, tile_points: int = 500_000, peer: bool = True,
-        repeat: int = 1, compile: str = "auto", backend: str = "auto") -> dict:
+        repeat: int = 1, compile: str = "auto", backend: str = "auto",
+        command: list[str] | None = None) -> dict:
+    """``command``: the stage arguments of the real command ``total`` times (``fgcloud run``'s, e.g.
+    ``["filter", "segment", "--device", "cpu"]``; see the module docstring); without it, ``total`` is
+    ``fgcloud segment``'s run in this process with the model already loaded."""
     import torch
 
     from fgcloud.bench.replicate import replicate
@@ -164,7 +203,13 @@ def run(inputs: list[Path], points: int | None, stages: tuple[str, ...] = STAGES
                         sink.write_points(c)
 
             timed("write", write)
-        if "total" in stages:
+        if "total" in stages and command:
+            runs = [time_command(src, Path(tmp), command, tile_points) for _ in range(max(repeat, 1))]
+            median = sorted(runs, key=lambda r: r["total_s"])[(len(runs) - 1) // 2]
+            out["command"] = {"command": f"fgcloud run IN -o OUT {' '.join(command)}", **median}
+            out["runs"]["total"] = [r["total_s"] for r in runs]
+            out["seconds"]["total"] = median["total_s"]
+        elif "total" in stages:
             def total():
                 run_segment([cloud], str(Path(tmp) / "seg.laz"), run_cfg, predictor=predictor)
 
