@@ -151,7 +151,7 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None,
     pixel = max(span / size, 1.5 * spacing) if span > 0 else 1.0
     raster = Raster(x0, y1, pixel, max(1, math.ceil((x1 - x0) / pixel)), max(1, math.ceil((y1 - y0) / pixel)), by)
     for cloud in live:
-        dims = cloud.header.point_format.dimension_names
+        dims = set(cloud.header.point_format.dimension_names)  # a generator: read once, tested per chunk
         if by == "intensity" and "intensity" not in dims:
             raise InputError(f"{cloud.name}: has no intensity to draw (--by intensity)")
         for rec in cloud.chunks():

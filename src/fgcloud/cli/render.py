@@ -5,7 +5,9 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
-out = Console(highlight=False)
+# no markup: the text is data (a file's CRS unit "[metre]", a hint "pip install 'fgcloud[open3d]'"), which
+# rich would otherwise read as style tags and drop
+out = Console(highlight=False, markup=False)
 
 
 def _fmt(v) -> str:
@@ -27,7 +29,7 @@ def render_stats(r: dict) -> None:
         crs_text += f" [{crs['unit']}]"
     if crs["epsg"]:
         crs_text += f" EPSG:{crs['epsg']}"
-    density = (f"{r['density']:.2f} pt/m² (occupied {r['density_cell_m']:.2f} m cells)"
+    density = (f"{r['density']:.3g} pt/m² of the occupied area"
                if r["density"] is not None else f"n/a ({r['density_note']})")
     rows = [
         ("points", f"{r['points']:,}"),
@@ -167,6 +169,16 @@ def render_pipeline(result: dict) -> None:
     if "filter_speedup_vs_open3d" in result:
         out.print(f"filter: {result['filter_speedup_vs_open3d']:.2f}x faster than Open3D on the same points")
     _print_peer(result)
+    if "command" in result:
+        cmd = result["command"]
+        t = Table(title=f"total: {cmd['command']}, by its own stages", title_justify="left")
+        for col in ("stage", "seconds", "share"):
+            t.add_column(col, justify="right")
+        for k, v in [*cmd["stages_s"].items(), ("other (start, imports, checks)", cmd["other_s"]),
+                     ("total", cmd["total_s"])]:
+            name = f"  {k} (in segment)" if k in cmd["within_segment"] else k
+            t.add_row(name, f"{v:.3f}", f"{100 * v / cmd['total_s']:.1f}%" if cmd["total_s"] else "-")
+        out.print(t)
     if "total_check" in result:
         out.print(result["total_check"]["note"])
     out.print(f"peak RSS {result['peak_rss_mb']:.0f} MiB")

@@ -1,8 +1,10 @@
 """``fgcloud stats``: one streaming pass over a file, memory bounded whatever its size.
 
-Density is points per m² over occupied square cells of 1 m (the convention of the shared data's
-MANIFEST), converted through the CRS units; cells grow when the extent would need more than
-10^8 of them, and the cell used is reported. Exact duplicates (same integer X, Y, Z) are counted
+Density is the one figure every stage uses (``tiling.tiled.histogram_density``): points per m² of the
+occupied area, counted on the tiler's grid over the header's box (in metres, through the CRS units), its
+cells merged until the block holding the median point has at least 16 points, so that a sparse survey is
+not measured on cells smaller than its spacing. It is what ``segment``'s domain warning and the model
+cards quote. Exact duplicates (same integer X, Y, Z) are counted
 through hash buckets spilled to disk (at least 16, and one per 2^19 points of the header's count), so they
 need memory proportional to a bucket only: about 25 MB whatever the file size.
 """
@@ -18,7 +20,6 @@ import numpy as np
 from fgcloud.classes import class_name
 from fgcloud.io import PointCloud, provenance
 
-MAX_DENSITY_CELLS = 10**8
 DUPLICATE_BUCKETS = 16
 BUCKET_POINTS = 2**19
 MAX_BUCKETS = 16384
@@ -43,27 +44,27 @@ class _Range:
         return [self.lo, self.hi] if self.seen else None
 
 
-class _OccupiedCells:
-    """A bitmap of occupied xy cells over the header's box."""
+class _Histogram:
+    """Point counts per xy cell on the tiler's grid (``Grid.covering`` of the header's box, metres from a
+    floored origin), as ``TiledCloud`` counts them: the input of ``histogram_density``."""
 
-    def __init__(self, mins: np.ndarray, maxs: np.ndarray, cell_units: float) -> None:
-        extent = np.maximum(maxs[:2] - mins[:2], 0)
-        while float(np.prod(extent // cell_units + 1)) > MAX_DENSITY_CELLS:  # one side may be far longer
-            cell_units *= 2
-        self.cell = cell_units
-        self.x0, self.y0 = float(mins[0]), float(mins[1])
-        self.nx = int(extent[0] // cell_units) + 1
-        self.ny = int(extent[1] // cell_units) + 1
-        self.bits = np.zeros(self.nx * self.ny, dtype=bool)
+    def __init__(self, mins: np.ndarray, maxs: np.ndarray, metres: float) -> None:
+        from fgcloud.tiling.plan import Grid
+
+        lo, hi = np.asarray(mins[:2], float) * metres, np.asarray(maxs[:2], float) * metres
+        self.metres, self.origin = metres, np.floor(lo)
+        self.grid = Grid.covering(lo - self.origin, hi - self.origin)
+        self.counts = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
 
     def add(self, x: np.ndarray, y: np.ndarray) -> None:
-        ix = np.clip(((x - self.x0) // self.cell).astype(np.int64), 0, self.nx - 1)
-        iy = np.clip(((y - self.y0) // self.cell).astype(np.int64), 0, self.ny - 1)
-        self.bits[ix * self.ny + iy] = True
+        g = self.grid
+        ix, iy = g.cells(x * self.metres - self.origin[0], y * self.metres - self.origin[1])
+        self.counts += np.bincount(ix * g.ny + iy, minlength=g.nx * g.ny).reshape(g.nx, g.ny)
 
-    @property
-    def occupied(self) -> int:
-        return int(self.bits.sum())
+    def density(self) -> float:
+        from fgcloud.tiling.tiled import histogram_density
+
+        return histogram_density(self.counts, self.grid.cell)
 
 
 def _open_files_allowed(wanted: int) -> int:
@@ -133,7 +134,7 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
     maxs = np.full(3, -np.inf)
     ranges = {name: _Range() for name in ("intensity", "gps_time", "red", "green", "blue") if name in dims}
     metres = crs.metres_per_unit
-    occupied = _OccupiedCells(np.asarray(h.mins), np.asarray(h.maxs), 1.0 / metres) if metres else None
+    occupied = _Histogram(np.asarray(h.mins), np.asarray(h.maxs), metres) if metres else None
     n = 0
     from fgcloud.workdir import WorkFolder
 
@@ -153,11 +154,7 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
             if dup is not None:
                 dup.add(np.asarray(chunk.X), np.asarray(chunk.Y), np.asarray(chunk.Z))
         n_dup = dup.count() if dup is not None else None
-    density = None
-    density_cell_m = None
-    if occupied is not None and n:
-        density_cell_m = occupied.cell * metres
-        density = n / (occupied.occupied * density_cell_m**2)
+    density = occupied.density() if occupied is not None and n else None
     return {
         "file": cloud.name,
         "format": cloud.format + (" (COPC)" if cloud.is_copc else ""),
@@ -176,7 +173,6 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
             "problem": crs.problem,
         },
         "density": density,
-        "density_cell_m": density_cell_m,
         "density_note": None if density is not None else ("no points" if not n else "coordinates in degrees"),
         "classes": {str(c): int(v) for c, v in enumerate(classes) if v},
         "class_names": {str(c): class_name(c) for c, v in enumerate(classes) if v},
