@@ -67,6 +67,8 @@ def test_stage_values_out_of_range(tmp_path, args, option):
 @pytest.mark.parametrize("args, option", [
     (["benchmark", "--stage", "read", "--input", SRC, "--points", "1000", "--points", "-5"], "--points"),
     (["benchmark", "--stage", "read", "--input", SRC, "--threads", "-3"], "--threads"),
+    (["benchmark", "--stage", "read", "--input", SRC, "--jobs", "-3"], "--jobs"),
+    (["segment", SRC, "-o", "-", "--jobs", "2000"], "--jobs"),
     (["benchmark", "--stage", "read", "--input", SRC, "--repeat", "0"], "--repeat"),
     (["evaluate", SRC, "--tile-points", "0"], "--tile-points"),
     (["preview", SRC, "-o", "p.png", "--size", "5"], "--size"),
@@ -146,6 +148,9 @@ def test_every_numeric_option_of_every_command_has_a_range():
 
     # train's --label-fraction and --epochs are checked with the config they override (training.load_config)
     elsewhere = {("train", "label_fraction"), ("train", "epochs")}
+    # the network's --jobs is checked where it becomes the thread count (cli.main.network_threads), against
+    # limits.JOBS; filter's hidden -m becomes --sigma before the ranges are checked
+    elsewhere |= {("segment", "jobs"), ("benchmark", "jobs"), ("filter", "sigma_m")}
     commands = typer.main.get_command(app).commands
     unchecked = []
     for command, cmd in commands.items():

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 import signal
 import sys
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from fgcloud import __version__
 from fgcloud.choices import Action, Backend, CatalogMode, Device, ExportFormat, Method, Statistic, VoxelMode, WriteMode
 from fgcloud.cli.convert import convert_cmd
 from fgcloud.cli.progress import say, stage_progress
-from fgcloud.errors import FgcloudError, InputError, OptionError
+from fgcloud.errors import FgcloudError, ImplausibleLabels, InputError, OptionError
 from fgcloud.evaluation.protocols import ProtocolName
 from fgcloud.models.pretrained import DEFAULT as DEFAULT_MODEL
 from fgcloud.models.pretrained import PRETRAINED
@@ -42,12 +43,85 @@ typer.core.TyperOption.display_type_rich = _flag_type
 # arguments are named for what they take (IN, FILE): no ``<list[str]>`` beside the name
 typer.core.TyperArgument.display_type_rich = lambda self, ctx: None if self.metavar else self.display_type(ctx)
 
+
+def _no_mid_word_breaks() -> None:
+    """Help text wraps at spaces only: click's wrapper breaks at hyphens by default, which cuts model names
+    (``fgnet-v0-ign-|dtm``) and options (``--min-|confidence``) across lines."""
+    from typer._click import _textwrap
+
+    class Wrapper(_textwrap.TextWrapper):
+        def __init__(self, *args, **kwargs) -> None:
+            kwargs.update(break_on_hyphens=False, break_long_words=False)
+            super().__init__(*args, **kwargs)
+
+    _textwrap.TextWrapper = Wrapper
+
+
+_no_mid_word_breaks()
+
+#: the width of an example line in help (click indents it by 2, in at most 78 columns)
+EXAMPLE_WIDTH = 76
+
+
+def fit_examples(text: str, width: int = EXAMPLE_WIDTH) -> str:
+    """The examples of a help text (its ``\\b`` blocks, which click never rewraps) fitted to ``width``: a line too
+    wide gets its ``# comment`` on a line of its own above it, and its command cut at spaces with shell
+    continuations (`` \\``), so that a comment is never pushed past the edge or wrapped under the command."""
+    paragraphs = []
+    for para in text.split("\n\n"):
+        lines = para.split("\n")
+        if lines[0].strip() != "\b":
+            paragraphs.append(para)
+            continue
+        fitted = lines[:1]
+        # one style per block: when a comment has to move above its command, all of them do
+        above = any(len(line) > width and " # " in line for line in lines[1:])
+        for line in lines[1:]:
+            command, sep, comment = line.partition(" # ")
+            if len(line) <= width and not (above and sep):
+                fitted.append(line)
+                continue
+            indent = line[: len(line) - len(line.lstrip())]
+            if sep:
+                fitted.append(f"{indent}# {comment.strip()}")
+            fitted += _continued(command.strip(), width, indent)
+        paragraphs.append("\n".join(fitted))
+    return "\n\n".join(paragraphs)
+
+
+def _continued(command: str, width: int, indent: str) -> list[str]:
+    """A shell command cut at spaces into lines of at most ``width``, each but the last ending in `` \\``."""
+    lines, current = [], indent
+    for word in command.split(" "):
+        if current.strip() and len(current) + 1 + len(word) + 2 > width:
+            lines.append(current + " \\")
+            current = indent + "    " + word
+        else:
+            current = f"{current} {word}" if current.strip() else current + word
+    return lines + [current]
+
+
+def _fitted_examples(format_help):
+    def wrapper(self, ctx, formatter):
+        if self.help:
+            self.help = fit_examples(self.help)
+        return format_help(self, ctx, formatter)
+
+    return wrapper
+
+
+typer.core.TyperCommand.format_help = _fitted_examples(typer.core.TyperCommand.format_help)
+
+# Plain (click) help, not rich panels: rich's table gives the names, types and help three columns of
+# whatever width is left and cuts them with an ellipsis (``--min-confiden…``) on an 80-column terminal;
+# click's layout puts a long name on its own line and wraps the help under it, whole words only.
 app = typer.Typer(
     name="fgcloud",
     help="FG-Net noise filtering, inverse-density sampling and segmentation for huge LiDAR files.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
 )
 
 Inputs = Annotated[list[str], typer.Argument(metavar="IN", help="Input LAS/LAZ/PLY files, folders or quoted globs ('-' for stdin); several are a catalog (--catalog).")]
@@ -55,9 +129,13 @@ Output = Annotated[str, typer.Option("-o", "--output", help="Output file ('-' fo
 Force = Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 Jobs = Annotated[int, typer.Option("--jobs", "-j", help="Worker processes over tiles (-1: one per core).")]
+NetworkJobs = Annotated[int, typer.Option("--jobs", "-j", help="CPU threads for the network (0 or -1: one per "
+                                         "core, torch's default).")]
+#: the old name of --jobs for the network (until 0.x): hidden, with a deprecation note, for one release
+OldThreads = Annotated[Optional[int], typer.Option("--threads", hidden=True, help="Deprecated: --jobs.")]
 TilePoints = Annotated[int, typer.Option("--tile-points", help="Maximum core points per tile.")]
 BackendOpt = Annotated[Backend, typer.Option("--backend", help="Where the network runs: torch, onnx (onnxruntime; "
-                                             "pip install 'fgcloud\\[onnx]'), auto (onnx for an .onnx --weights, else torch).")]
+                                             "pip install 'fgcloud[onnx]'), auto (onnx for an .onnx --weights, else torch).")]
 TmpDir = Annotated[Optional[str], typer.Option("--tmp-dir", help="Folder for spill files (default: system temp).")]
 ReportOpt = Annotated[Optional[Path], typer.Option("--report", help="Write a JSON report (config, counts, timings).")]
 BoundsOpt = Annotated[Optional[str], typer.Option(
@@ -77,7 +155,7 @@ class ExecutorChoice(str, Enum):
 
 
 ExecutorOpt = Annotated[ExecutorChoice, typer.Option("--executor", help="Catalog: run the files here (local) or "
-                                                     "as tasks on a Dask cluster (dask; pip install 'fgcloud\\[dask]').")]
+                                                     "as tasks on a Dask cluster (dask; pip install 'fgcloud[dask]').")]
 SchedulerOpt = Annotated[str, typer.Option("--scheduler", help="With --executor dask: a scheduler address "
                                            "(tcp://host:8786) or local:N for N local worker processes.")]
 RetriesOpt = Annotated[int, typer.Option("--retries", help="With --executor dask: runs of a file whose worker died.")]
@@ -89,14 +167,44 @@ class StdoutClosed(BaseException):
     """The reader of stdout went away (``| head``). Typer would exit 1; main() exits 141 quietly."""
 
 
-def os_error_line(exc: OSError) -> str:
-    """``path: cause`` for an OSError (disk full, read-only folder, permission), on one line."""
+#: the temporary files an output is written to before it is moved onto its name (io/writer.py, the catalog
+#: manifest, export): an error there is an error writing the output
+_PART_FILE = re.compile(r"^\..+\.part$")
+#: the options that name a file a command writes
+_OUTPUT_OPTIONS = ("output", "report", "preview", "plot", "rejected")
+
+
+def os_error_line(exc: OSError, targets: tuple[str, ...] = ()) -> str:
+    """``path: cause`` for an OSError (disk full, read-only folder, permission), on one line. A temporary
+    file's name is replaced by the output it stands for (one of ``targets`` in its folder)."""
     import errno as errno_names
 
     cause = exc.strerror or str(exc) or type(exc).__name__
     code = errno_names.errorcode.get(exc.errno or 0)
     cause = f"{cause} ({code})" if code else cause
-    return f"{exc.filename}: {cause}" if exc.filename else cause
+    if not exc.filename:
+        return cause
+    name = Path(os.fsdecode(exc.filename))
+    if _PART_FILE.match(name.name):
+        folder = name.absolute().parent
+        target = next((t for t in targets if t != "-" and Path(t).absolute().parent == folder), None)
+        return (f"{target}: cannot write it: {cause}" if target else
+                f"{folder}: cannot write an output in this folder: {cause}")
+    return f"{exc.filename}: {cause}"
+
+
+def _targets(kwargs: dict) -> tuple[str, ...]:
+    """The files a command was asked to write (its -o, --report, ...), for error messages."""
+    found = [str(kwargs[k]) for k in _OUTPUT_OPTIONS if kwargs.get(k) is not None]
+    ctx = kwargs.get("ctx")
+    args = list(getattr(ctx, "args", []) or [])  # fgcloud run parses its own arguments
+    for i, a in enumerate(args):
+        key, _, inline = a.partition("=")
+        if key in ("-o", "--output", "--report", "--rejected"):
+            value = inline or (args[i + 1] if i + 1 < len(args) else None)
+            if value:
+                found.append(value)
+    return tuple(found)
 
 
 def cli_errors(fn):
@@ -126,7 +234,7 @@ def cli_errors(fn):
                 raise Interrupted(stop_signal()) from None
             if isinstance(exc, BrokenPipeError):
                 raise StdoutClosed from None
-            say(f"fgcloud {command}: error: {os_error_line(exc)}")
+            say(f"fgcloud {command}: error: {os_error_line(exc, _targets(kwargs))}")
             raise typer.Exit(2) from None
         except Exception:
             if stop_signal() is not None:
@@ -159,6 +267,41 @@ def expand_inputs(inputs: list[str]) -> list[str]:
     return out
 
 
+def deprecated(command: str, old: str, instead: str) -> None:
+    say(f"fgcloud {command}: warning: {old} is deprecated and goes in the next release: {instead}")
+
+
+def network_threads(command: str, jobs: int, threads: int | None) -> int:
+    """The network's CPU threads from ``--jobs`` (-1 and 0: torch's default), or from the old ``--threads``."""
+    from fgcloud.limits import JOBS, Range, check_value
+
+    if threads is not None:
+        check_value("--threads", threads, Range(0, 1024))  # a refusal is the one line
+        deprecated(command, "--threads", "use --jobs (-j)")
+        return threads
+    check_value("--jobs", jobs, JOBS)
+    return max(jobs, 0)
+
+
+def old_spellings(command: str, params: dict, said_by: str | None = None) -> dict:
+    """``params`` with the hidden old spellings of options (kept for one release) folded into the current
+    ones, each noted on stderr: ``filter -m`` (``--sigma``), ``segment --threads`` (``--jobs``) and
+    ``segment --workers`` (tile preparation threads: one, the default, overlaps the network)."""
+    said_by = said_by or command
+    if command == "filter" and "sigma_m" in params:
+        m = params.pop("sigma_m")
+        if m is not None:
+            deprecated(said_by, "-m", "use --sigma")
+            params["sigma"] = m
+    if command == "segment":
+        params["threads"] = network_threads(said_by, params.get("jobs", 0), params.get("threads"))
+        if params.get("workers") is None:
+            params["workers"] = 1
+        else:
+            deprecated(said_by, "--workers", "one thread prepares the next tiles while the network runs")
+    return params
+
+
 def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str], output: str, *, catalog, resume: bool,
             force: bool, tmp_dir: str | None, report: Path | None, tile_points: int, quiet: bool, single,
             executor: str = "local", scheduler: str = "local:2", retries: int = 2, crop=None):
@@ -172,11 +315,15 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
     from fgcloud.runner.pipeline import PipelineOptions
 
     paths = expand_inputs(inputs)
-    mode = _v(catalog) or ("per-file" if len(paths) > 1 else None)
+    # a trailing slash says "a folder", as -o does for several inputs: one input then goes into it by its name
+    mode = _v(catalog) or ("per-file" if len(paths) > 1 or names_folder(output) else None)
     if resume and mode != "per-file":
         raise OptionError("--resume applies to a catalog run (several inputs, --catalog per-file)")
     if _v(executor) == "dask" and mode != "per-file":
         raise OptionError("--executor dask runs a catalog (several inputs, --catalog per-file) file by file")
+    if mode == "merge" and names_folder(output):
+        raise OptionError(f"-o {output}: a folder, and --catalog merge writes one file: give -o FILE (.las, .laz, "
+                          ".copc.laz or .ply)")
     if mode == "per-file" and output == "-":
         raise OptionError("-o -: a catalog writes one file per input into a folder; give -o FOLDER")
     with open_clouds(paths, tmp_dir, crop=crop if mode != "per-file" else None, skip_outside=mode == "merge") as clouds:
@@ -223,17 +370,23 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
 
                     with OutputSet(force) as outputs:
                         outputs.add_text(report, strict_json(rep.to_dict()))
-        warn(clouds, command)
+        warn(clouds, command, report)
     if mode == "per-file":
         if not quiet:
             if rep.empty:
                 n = len(rep.empty)
                 say(f"fgcloud {command}: {n} file{'s have' if n > 1 else ' has'} no point inside {crop.describe()}: "
                     "no output")
-            say(f"fgcloud {command}: {len(rep.files)} files done, {len(rep.skipped)} already done (--resume), into "
-                f"{output}; {rep.timings['total']:.1f} s")
+            done = len(rep.files)
+            say(f"fgcloud {command}: {done} file{'' if done == 1 else 's'} done, {len(rep.skipped)} already done "
+                f"(--resume), into {output}; {rep.timings['total']:.1f} s")
         return None
     return rep
+
+
+def names_folder(output: str) -> bool:
+    """``-o newdir/`` (a folder, whether or not it exists yet) or ``-o folder`` that exists."""
+    return output != "-" and (output.endswith(("/", os.sep)) or Path(output).is_dir())
 
 
 def _v(value):
@@ -249,11 +402,63 @@ def parse_crop(bounds: str | None, polygon: str | None):
     return parse(bounds, polygon)
 
 
-def warn(clouds, command: str) -> None:
-    """Print each input's warnings on stderr, one line each: ``fgcloud CMD: warning: FILE: ...``."""
+#: the longest warning or error line: what a terminal shows whole (the details go to --report)
+LINE_WIDTH = 160
+
+
+def _without_last_aside(text: str) -> str:
+    """``text`` less its last top-level `` (...)``, or ``text`` when it has none."""
+    depth, start, last = 0, None, None
+    for i, ch in enumerate(text):
+        if ch == "(":
+            if depth == 0:
+                start = i
+            depth += 1
+        elif ch == ")" and depth:
+            depth -= 1
+            if depth == 0 and start:
+                last = (start, i + 1)
+    if last is None:
+        return text
+    a, b = last
+    return (text[:a].rstrip() + text[b:]).strip()
+
+
+def warn(clouds, command: str, report=None, whole: str | None = None) -> None:
+    """Print each input's warnings on stderr, one line each: ``fgcloud CMD: warning: FILE: ...``, at most
+    LINE_WIDTH characters; the whole text is in ``report`` (the run's --report) or where ``whole`` says."""
     for cloud in clouds:
         for line in cloud.warnings:
-            say(f"fgcloud {command}: warning: {line}")
+            say(short_line(f"fgcloud {command}: warning: ", line, report, whole=whole))
+
+
+def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: str | None = None) -> str:
+    """``prefix + text + tail`` on one line of at most LINE_WIDTH characters. A longer text loses, in turn:
+    its file's folders, its asides (`` (...)``: a remedy, the training ranges; the last first), its last
+    clauses (``; ...``), the end of its first; what was left out is marked `` …`` and the line says where
+    the whole text is (``report``, else ``whole``), when there is room for it."""
+    text = " ".join(text.split())  # one line, whatever the message held
+
+    def fits(body: str, extra: str = "") -> bool:
+        return len(prefix + body + tail + extra) <= LINE_WIDTH
+
+    if fits(text):
+        return prefix + text + tail
+    head, sep, rest = text.partition(": ")
+    if sep and "/" in head and " " not in head:  # "/long/path/file.laz: ..." -> "file.laz: ..."
+        text = f"{Path(head).name}: {rest}"
+        if fits(text):
+            return prefix + text + tail
+    hint = f" (whole in {Path(report).name})" if report is not None else f" (whole: {whole or '--report FILE'})"
+    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
+        text = shorter
+    while not fits(text, " …") and text.rfind("; ") > text.find(": "):  # never into the file's name
+        text = text[: text.rfind("; ")]
+    if not fits(text, " …"):  # one clause too long: cut at a word, leaving room to say where the rest is
+        budget = LINE_WIDTH - len(prefix + tail + hint) - 2
+        text = text[: text.rfind(" ", 0, budget) if " " in text[:budget] else budget].rstrip(" ;,:(")
+    text += " …"
+    return prefix + text + tail + (hint if fits(text, hint) else "")
 
 
 def _version(value: bool) -> None:
@@ -285,7 +490,8 @@ def _root(
 @app.command()
 @cli_errors
 def stats(
-    files: Annotated[list[str], typer.Argument(metavar="FILE", help="LAS/LAZ/PLY files ('-' for stdin).")],
+    files: Annotated[list[str], typer.Argument(metavar="FILE", help="LAS/LAZ/PLY files, folders or quoted globs "
+                                               "('-' for stdin).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (a list, one object per file).")] = False,
     duplicates: Annotated[bool, typer.Option("--duplicates/--no-duplicates", help="Count exact XYZ duplicates.")] = True,
     bounds: BoundsOpt = None,
@@ -303,6 +509,7 @@ def stats(
     from fgcloud.io.stats import file_stats
 
     crop = parse_crop(bounds, polygon)
+    files = expand_inputs(files)  # folders and quoted globs, as every command takes them
     results, failed = [], 0
     for name in files:
         try:
@@ -328,7 +535,8 @@ def stats(
                     results.append(file_stats(cloud, duplicates=duplicates))
             finally:
                 cloud.close()
-            warn([cloud], "stats")
+            results[-1]["warnings"] = list(cloud.warnings)  # whole, where the line on stderr may be cut
+            warn([cloud], "stats", whole="stats --json")
         except FgcloudError as exc:
             failed += 1
             say(f"fgcloud stats: error: {exc}")
@@ -360,7 +568,8 @@ def filter_cmd(
     output: Output,
     radius: Annotated[str, typer.Option("--radius", "-r", help="Ball radius in metres, or 'auto' (4 mean spacings).")] = "auto",
     min_neighbors: Annotated[int, typer.Option("--min-neighbors", help="Omega: at most this many neighbours = isolated.")] = 2,
-    sigma: Annotated[float, typer.Option("--sigma", "-m", help="m: reject mean distances outside mu +- m sigma.")] = 4.0,
+    sigma: Annotated[float, typer.Option("--sigma", help="m: reject mean distances outside mu +- m sigma.")] = 4.0,
+    sigma_m: Annotated[Optional[float], typer.Option("-m", hidden=True, help="Deprecated: --sigma.")] = None,
     k: Annotated[int, typer.Option("--k", help="Cap on neighbours per point (the k nearest within r).")] = 16,
     upper_only: Annotated[bool, typer.Option("--upper-only", help="One-sided test (reject only d > mu + m sigma).")] = False,
     statistic: Annotated[Statistic, typer.Option("--statistic", help="mu/sigma over per-point means or over all pairs (Eqs. 1-2).")] = Statistic.point,
@@ -395,7 +604,7 @@ def filter_cmd(
     from fgcloud.filtering import run_filter
     from fgcloud.runner.stages import filter_config
 
-    params = dict(locals())
+    params = old_spellings("filter", dict(locals()))
     cfg, run, auto, base = filter_config(params)
     rep = execute("filter", [("filter", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
@@ -552,10 +761,13 @@ def run_cmd(ctx: typer.Context) -> None:
                                   report=opts.report, merge=merge)
         return run_pipeline(clouds, opts.output, stages, options, progress)
 
-    rep = execute("run", stage_args, opts.inputs, opts.output, catalog=opts.catalog, resume=opts.resume,
-                  force=opts.force, tmp_dir=opts.tmp_dir, report=opts.report, tile_points=opts.tile_points,
-                  quiet=opts.quiet, single=single, executor=opts.executor, scheduler=opts.scheduler,
-                  retries=opts.retries, crop=parse_crop(opts.bounds, opts.polygon))
+    try:
+        rep = execute("run", stage_args, opts.inputs, opts.output, catalog=opts.catalog, resume=opts.resume,
+                      force=opts.force, tmp_dir=opts.tmp_dir, report=opts.report, tile_points=opts.tile_points,
+                      quiet=opts.quiet, single=single, executor=opts.executor, scheduler=opts.scheduler,
+                      retries=opts.retries, crop=parse_crop(opts.bounds, opts.polygon))
+    except ImplausibleLabels as exc:
+        raise refused(exc, opts.report, opts.force, "run") from None
     if rep is not None and not opts.quiet:
         say(f"fgcloud run: {' -> '.join(n for n, _ in stage_args)}: {rep.points_in} points in, {rep.points_out} out "
             f"in {rep.timings['total']:.1f} s")
@@ -674,7 +886,7 @@ def _stage_params(name: str, args: list[str]) -> dict:
     for (stage, option), reason in COMMAND_ONLY.items():
         if stage == name and ctx.params.get(option) not in (None, False):
             raise OptionError(f"{name} --{option} {ctx.params[option]}: {reason}")
-    return dict(ctx.params)
+    return old_spellings(name, dict(ctx.params), said_by="run")
 
 
 def _pipeline_file(path: str) -> list[tuple[str, dict]]:
@@ -736,7 +948,8 @@ class BenchStage(str, Enum):
 @cli_errors
 def benchmark(
     stage: Annotated[BenchStage, typer.Option("--stage", help="all (every pipeline stage), one of them, or filter / sample (size sweeps beside Open3D).")] = BenchStage.all,
-    inputs: Annotated[Optional[list[Path]], typer.Option("--input", metavar="<file>", help="Input file (repeatable); default: BCTS tiles or the sample.")] = None,
+    inputs: Annotated[Optional[list[Path]], typer.Option("--input", metavar="<file>", help="Input file (repeatable); default: the shipped sample (--stage filter / sample: the BCTS tiles of "
+    "../shared/data when there).")] = None,
     points: Annotated[Optional[list[int]], typer.Option("--points", metavar="<int>", help="Sizes to time (replicating the input); repeatable.")] = None,
     repeat: Annotated[int, typer.Option("--repeat", help="Runs per figure (the median is reported).")] = 3,
     peer: Annotated[bool, typer.Option("--peer/--no-peer", help="Time Open3D on the same points when installed.")] = True,
@@ -746,7 +959,8 @@ def benchmark(
     force: Force = False,
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help="Model for the network stages (default: shipped).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
-    threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
+    jobs: NetworkJobs = 0,
+    threads: OldThreads = None,
     tile_points: TilePoints = 500_000,
     compile_: Annotated[str, typer.Option("--compile", help="As for segment: auto, on, off (compile time reported "
                                           "apart as warmup_s, outside the network figure).")] = "auto",
@@ -763,7 +977,8 @@ def benchmark(
     from fgcloud.bench.common import SAMPLE, default_inputs
     from fgcloud.limits import check as check_ranges
 
-    check_ranges("benchmark", {"repeat": repeat, "points": points, "threads": threads, "tile_points": tile_points})
+    threads = network_threads("benchmark", jobs, threads)
+    check_ranges("benchmark", {"repeat": repeat, "points": points, "tile_points": tile_points})
     if plot is not None and stage is not BenchStage.sample:
         raise OptionError(f"--plot {plot}: the plot is of the sampling sweep: give --stage sample")
     if stage not in (BenchStage.filter, BenchStage.sample):
@@ -774,9 +989,13 @@ def benchmark(
             if not p.exists():
                 raise OptionError(f"--input {p}: no such file")
         stages = pipeline.STAGES if stage is BenchStage.all else (stage.value,)
+        # total: the real command, with its own defaults but for the options given here
+        command = [*(["filter"] if "filter" in stages else []), "segment", "--device", device.value, "--jobs",
+                   str(threads), "--compile", compile_, "--backend", backend.value,
+                   *(["--weights", weights] if weights else [])]
         result = pipeline.run(paths, points[0] if points else None, stages, weights=weights, device=device.value,
                               threads=threads, tile_points=tile_points, peer=peer, repeat=repeat, compile=compile_,
-                              backend=backend.value)
+                              backend=backend.value, command=command)
         if as_json:
             sys.stdout.write(strict_json(result))
         else:
@@ -816,14 +1035,16 @@ def segment(
     output: Output,
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help=f"Checkpoint, an .onnx from fgcloud export, or a shipped model's name ({', '.join(PRETRAINED)}; default: {DEFAULT_MODEL}).")] = None,
     device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
-    threads: Annotated[int, typer.Option("--threads", help="CPU threads for the network (0: torch default).")] = 0,
+    jobs: NetworkJobs = 0,
+    threads: OldThreads = None,
     write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
     probabilities: Annotated[bool, typer.Option("--probabilities", help="Add confidence and per-class probability extra dimensions.")] = False,
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Only overwrite where the model's confidence is at least this.")] = 0.0,
     keep_classes: Annotated[Optional[str], typer.Option("--keep-classes", help="Leave points of these codes untouched, e.g. 7,18.")] = None,
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
     halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
-    workers: Annotated[int, typer.Option("--workers", help="CPU threads preparing upcoming tiles (0: none).")] = 1,
+    workers: Annotated[Optional[int], typer.Option("--workers", hidden=True, help="Deprecated: CPU threads "
+                                                   "preparing upcoming tiles (0: none; default 1).")] = None,
     prefetch: Annotated[int, typer.Option("--prefetch", help="Prepared tiles kept ready ahead of the network.")] = 2,
     batch_points: Annotated[int, typer.Option(
         "--batch-points", help="Run consecutive tiles as one batch up to this many points (-1: 2e6 on CUDA, "
@@ -865,16 +1086,19 @@ def segment(
     from fgcloud.inference.segment import run_segment
     from fgcloud.runner.stages import segment_config
 
-    params = dict(locals())
+    params = old_spellings("segment", dict(locals()))
     params.pop("preview")
     run = segment_config(params)
     if preview is not None:
         _check_preview(preview, inputs, output, report, force)
-    rep = execute("segment", [("segment", params)], inputs, output, catalog=catalog, resume=resume, force=force,
-                  tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor, scheduler=scheduler,
-                  retries=retries, crop=parse_crop(bounds, polygon),
-                  single=lambda clouds, progress, merge: run_segment(clouds, output, run, progress=progress,
-                                                                     report_path=report, merge=merge))
+    try:
+        rep = execute("segment", [("segment", params)], inputs, output, catalog=catalog, resume=resume, force=force,
+                      tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet, executor=executor,
+                      scheduler=scheduler, retries=retries, crop=parse_crop(bounds, polygon),
+                      single=lambda clouds, progress, merge: run_segment(clouds, output, run, progress=progress,
+                                                                         report_path=report, merge=merge))
+    except ImplausibleLabels as exc:
+        raise refused(exc, report, force, "segment") from None
     if preview is not None:
         drawn = [output] if rep is not None else sorted(str(p) for p in Path(output).iterdir()
                                                         if p.suffix.lower() in (".las", ".laz", ".ply"))
@@ -882,11 +1106,46 @@ def segment(
         _write_preview(drawn, preview, "class", 2048, force, quiet, "segment", class_dim=labels)
     if rep is None:
         return
-    n = max(rep.points, 1)
     if not quiet:
-        t = rep.timings
-        say(f"fgcloud segment: {rep.points} points in {rep.tiles} tiles on {rep.device} ({rep.backend}): "
-            f"{t['total']:.1f} s ({t['total'] / n * 1e5:.3f} s per 1e5 points; network {t['network'] / n * 1e5:.3f})")
+        say(f"fgcloud segment: {segment_summary(rep)}")
+
+
+def segment_summary(rep) -> str:
+    """The run in one line: points, tiles, where it ran, time (per 10^5 points when there were points), and
+    the model's loading apart: a fixed cost, which per point would make a small file look slow."""
+    t = rep.timings
+    where = f"on {rep.device} ({rep.backend})"
+    load = f"; model load {t['load_model']:.1f} s" if "load_model" in t else ""
+    if not rep.points:
+        return f"0 points: nothing to segment, the output is empty ({where}, {t['total']:.1f} s{load})"
+    per = 1e5 / rep.points
+    return (f"{rep.points:,} points in {rep.tiles} tile{'' if rep.tiles == 1 else 's'} {where}: {t['total']:.1f} s "
+            f"({t['total'] * per:.3f} s per 1e5 points; network {t.get('network', 0.0) * per:.3f}){load}")
+
+
+def refused(exc: ImplausibleLabels, report, force: bool, command: str) -> ImplausibleLabels:
+    """``--strict`` stopped the run: the labelled output is not written, but ``--report`` is (what the
+    cloud looked like, the guard's figures, the remedy), and the error is one short line pointing to it."""
+    detail = getattr(exc, "detail", None)
+    if detail is None:
+        return exc
+    if report is not None and getattr(exc, "report", None) is not None:
+        from fgcloud.io.writer import OutputSet
+
+        with OutputSet(force) as outputs:
+            outputs.add_text(report, strict_json(exc.report))
+    verdict = getattr(exc, "verdict", None) or {}
+    shares = verdict.get("shares") or {}
+    if shares and verdict.get("failed"):  # the gist: the class that took the file, how many checks failed
+        top = max(shares, key=shares.get)
+        n = len(verdict["failed"])
+        detail = (f"{detail.partition(': implausible labels')[0]}: implausible labels: {shares[top]:.0%} {top} "
+                  f"({n} failed check{'s' if n > 1 else ''})")
+    line = short_line(f"fgcloud {command}: error: ", detail, report, tail="; nothing written (--strict)")
+    more = f" (figures and remedy in {Path(report).name})" if report is not None else ""
+    if more and "(whole in" not in line and len(line + more) <= LINE_WIDTH:
+        line += more
+    return ImplausibleLabels(line.removeprefix(f"fgcloud {command}: error: "))
 
 
 def _check_preview(preview: str, inputs: list[str], output: str, report: Path | None, force: bool) -> None:
@@ -1115,6 +1374,29 @@ def _write_png(target: Path, png: bytes, force: bool) -> None:
 
     with OutputSet(force) as outputs:
         outputs.add_bytes(target, png)
+
+
+#: each command in ``fgcloud --help``'s listing, whole (click would cut its first sentence to the width left)
+SHORT_HELP = {
+    "stats": "Count, bounds, CRS, density, classes of each file.",
+    "convert": "Benchmark datasets (SemanticKITTI, S3DIS and others) to LAS/LAZ.",
+    "raster": "A DTM, DSM, CHM, density or class GeoTIFF.",
+    "translate": "Convert formats, select points, reproject.",
+    "filter": "Classify or remove noise (low points, birds, clusters).",
+    "sample": "Down-sample: inverse density, random, voxel, FPS.",
+    "ground": "Ground points (SMRF) and height above ground.",
+    "run": "Chain stages in one pass (one decode, one write).",
+    "benchmark": "Time each stage, and the whole command.",
+    "segment": "Semantic segmentation with FG-Net.",
+    "preview": "A top-down PNG of a file or a catalog.",
+    "train": "Train FG-Net on labelled files.",
+    "export": "Export the network to ONNX or TorchScript.",
+    "evaluate": "OA, mIoU and the confusion matrix against labels.",
+}
+for _info in app.registered_commands:
+    _name = _info.name or _info.callback.__name__.removesuffix("_cmd").replace("_", "-")
+    if _info.short_help is None and _name in SHORT_HELP:
+        _info.short_help = SHORT_HELP[_name]
 
 
 def _quiet_libraries() -> None:
