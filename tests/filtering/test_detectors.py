@@ -184,16 +184,13 @@ def test_ring_minimum_is_the_ring():
     assert edge == min(a[p, q] for p in range(3) for q in range(3) if max(p, q) == 2)
 
 
-@pytest.mark.slow
-def test_catalog_per_file_matches_merged(tmp_path):
-    """A catalog: each file with its neighbours' points as context gives the verdicts of the merged files.
-    ivf exactly (voxels on map multiples, context >= its halo); elm and dtm read per-cloud rasters whose
-    reference propagates (ELM's good cells) or whose fill is global (SMRF): a handful of points may differ."""
-    from fgcloud.cli.main import app
+@pytest.fixture(scope="module")
+def injected_catalog(tmp_path_factory):
+    """The six adjacent IGN grid tiles (a real catalog, 411,318 points with the noise) with noise of every kind
+    injected inside each file's box; the file paths."""
     from tests.conftest import shared
 
-    src = tmp_path / "src"
-    src.mkdir()
+    src = tmp_path_factory.mktemp("catalog")
     for k, p in enumerate(sorted(shared("als/ign/tiles_770500_6277500").glob("*.laz"))):
         las = laspy.read(p)
         xyz = np.stack([las.x, las.y, las.z], axis=1)
@@ -202,15 +199,36 @@ def test_catalog_per_file_matches_merged(tmp_path):
         lo, hi = xyz.min(axis=0) - o, xyz.max(axis=0) - o
         inside = (inj.kind < 0) | ((inj.xyz[:, :2] >= lo[:2]) & (inj.xyz[:, :2] <= hi[:2])).all(axis=1)
         write_cloud(src / p.name, inj.xyz[inside] + o, p)
-    files = sorted(str(p) for p in src.glob("*.laz"))
-    for methods, allowed in (("ivf", 0), ("elm", 20), ("dtm", 10)):
-        per, merged = tmp_path / f"per_{methods}", tmp_path / f"merged_{methods}.laz"
-        per.mkdir()
-        for target, mode in ((per, "per-file"), (merged, "merge")):
-            res = CliRunner().invoke(app, ["filter", "-q", *files, "-o", str(target), "--catalog", mode,
-                                           "--method", methods])
-            assert res.exit_code == 0, res.output
-        a = np.concatenate([np.asarray(laspy.read(per / Path(f).name).classification) for f in files])
-        b = np.asarray(laspy.read(merged).classification)
-        assert len(a) == len(b) and (b != 1).sum() > 100
-        assert (a != b).sum() <= allowed, methods
+    return sorted(str(p) for p in src.glob("*.laz"))
+
+
+def catalog_differences(files, tmp_path, methods: str) -> int:
+    """Points whose class differs between ``--catalog per-file`` (each file with its neighbours as context) and
+    ``--catalog merge``."""
+    from fgcloud.cli.main import app
+
+    per, merged = tmp_path / f"per_{methods}", tmp_path / f"merged_{methods}.laz"
+    per.mkdir()
+    for target, mode in ((per, "per-file"), (merged, "merge")):
+        res = CliRunner().invoke(app, ["filter", "-q", *files, "-o", str(target), "--catalog", mode,
+                                       "--method", methods])
+        assert res.exit_code == 0, res.output
+    a = np.concatenate([np.asarray(laspy.read(per / Path(f).name).classification) for f in files])
+    b = np.asarray(laspy.read(merged).classification)
+    assert len(a) == len(b) and (b != 1).sum() > 100
+    return int((a != b).sum())
+
+
+def test_catalog_elm_per_file_matches_merged(injected_catalog, tmp_path):
+    """ELM's reference propagates from cell to cell: with two cells of context (20 m) 6 points differed
+    between a file run with its neighbours and the merged files; with ``ELM_REACH`` cells, none."""
+    assert catalog_differences(injected_catalog, tmp_path, "elm") == 0
+
+
+@pytest.mark.slow
+def test_catalog_per_file_matches_merged(injected_catalog, tmp_path):
+    """A catalog: each file with its neighbours' points as context gives the verdicts of the merged files, for
+    every method, on this real catalog (ivf by construction: voxels on map multiples, context >= its halo; elm
+    and dtm read per-cloud rasters whose exactness has bounds: docs/filter.md)."""
+    for methods in ("ivf", "elm", "dtm"):
+        assert catalog_differences(injected_catalog, tmp_path, methods) == 0, methods

@@ -67,6 +67,13 @@ DTM_MAX_CELLS = 250_000
 PIT_PASSES = 3
 #: lowest points kept per ELM cell (noise deeper than this many points in one 10 m cell hides the ground)
 ELM_KEEP = 8
+#: cells of a catalog's context for ``elm``. A cell's reference is its neighbours' lowest good points, and
+#: "good" is judged against their own neighbours, round after round: the exact reach is the rounds of
+#: ``elm_reference`` + 1 cells (+ one partly covered), 18 cells, 180 m, a ring of context larger than a
+#: 1 km tile's points held in memory. 2 cells (the neighbour and its neighbours) left 6 of 411,318 points
+#: different on the six IGN grid tiles with injected noise (per file against merged); 4 cells: none
+#: (docs/filter.md, "Exactness across a catalog's files")
+ELM_REACH = 4
 #: cell and voxel indices are floor(v / size + EPS): a point exactly on a border (common: coordinates on a
 #: 1 cm grid, borders on whole metres) falls on the same side whichever origin its block coordinates have
 #: (a catalog's file alone and the merged files differ by one rounding)
@@ -147,9 +154,10 @@ class NoiseConfig:
 
     def raster_reach(self, density: float) -> float:
         """How far a neighbouring file's points reach into this file's raster verdicts (a catalog's context):
-        ELM's neighbouring cell; for ``dtm`` the widest pit ring plus SMRF's window (``fgcloud ground``'s
-        context is the window alone). The empty-cell fill is global, so this bounds, not proves, the reach."""
-        reach = 2 * self.elm_cell if "elm" in self.methods else 0.0
+        ``ELM_REACH`` cells for ``elm``; for ``dtm`` the widest pit ring plus SMRF's window (``fgcloud ground``'s
+        context is the window alone). Neither is a proof: ELM's exact reach is 18 cells, and SMRF's empty-cell
+        fill is global (docs/filter.md, "Exactness across a catalog's files")."""
+        reach = ELM_REACH * self.elm_cell if "elm" in self.methods else 0.0
         if "dtm" in self.methods:
             g = GroundConfig()
             reach = max(reach, g.window + PIT_RINGS[-1] * g.cell_for(density))
