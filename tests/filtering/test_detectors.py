@@ -225,6 +225,23 @@ def test_catalog_elm_per_file_matches_merged(injected_catalog, tmp_path):
     assert catalog_differences(injected_catalog, tmp_path, "elm") == 0
 
 
+def test_dtm_does_not_depend_on_empty_raster_rows(tile):
+    """A catalog's file at the catalog's outer edge gets a raster that goes on past its points (the context
+    margin, on every side); the merged files' raster ends at the points. Empty rows changed the DTM near that
+    edge (SMRF fills and opens them: on a 1 km tile cut into four, 18 of 20 points that differed were there);
+    the raster is cut to the cells that hold points. The DTM at every point is the same bits."""
+    xyz, _ = tile
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    cfg = NoiseConfig(methods=("dtm",))
+    ground = []
+    for pad in (0.0, 30.0):
+        r = det.NoiseRasters(x.min(), y.min(), x.max() + pad, y.max() + pad, 24.0, cfg)
+        r.add(x, y, z)
+        r.finish()
+        ground.append(np.concatenate(r.dtm.at(x, y)))
+    assert np.array_equal(ground[0], ground[1])
+
+
 @pytest.mark.slow
 def test_catalog_per_file_matches_merged(injected_catalog, tmp_path):
     """A catalog: each file with its neighbours' points as context gives the verdicts of the merged files, for

@@ -201,6 +201,7 @@ class NoiseRasters:
 
     def finish(self) -> None:
         if "dtm" in self.cfg.methods:
+            self.dtm_zmin = crop_to_points(self.dtm_zmin, self.dtm_grid)
             zmin = np.where(np.isfinite(self.dtm_zmin), self.dtm_zmin, np.nan)
             pits = pit_cells(zmin, self.cfg.dtm_low, self.cfg.pit_area / self.dtm_grid.cell ** 2)
             self.pits = int(pits.sum())
@@ -250,6 +251,26 @@ def aligned_grid(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray
     grid.nx = int(np.floor((hi[0] + grid.shift[0]) / c + EPS)) - grid.i0 + 1
     grid.ny = int(np.floor((hi[1] + grid.shift[1]) / c + EPS)) - grid.j0 + 1
     return grid
+
+
+def crop_to_points(zmin: np.ndarray, grid: RasterGrid) -> np.ndarray:
+    """``zmin`` (nx, ny; inf = empty) cut to the rows and columns from the first to the last holding a point, and
+    ``grid`` (an ``aligned_grid``) moved to match, in place.
+
+    Why: SMRF fills empty cells and opens the surface with edge-replicating filters, so empty rows beyond the
+    points change the DTM near that edge. The raster's box comes from the header (plus, in a catalog, the
+    context margin), so at a catalog's outer edge a file run with its neighbours and the merged files had
+    rasters ending at different cells (a real 1 km tile cut into four: 20 points of 289,055 differed, 2 after)."""
+    filled = np.isfinite(zmin)
+    if not filled.any():
+        return zmin
+    rows, cols = np.flatnonzero(filled.any(axis=1)), np.flatnonzero(filled.any(axis=0))
+    i0, i1, j0, j1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    grid.i0, grid.j0 = grid.i0 + i0, grid.j0 + j0
+    grid.x0 = grid.i0 * grid.cell - float(grid.shift[0])  # as ``aligned_grid`` computes it: the same bits
+    grid.y0 = grid.j0 * grid.cell - float(grid.shift[1])
+    grid.nx, grid.ny = i1 - i0, j1 - j0
+    return np.ascontiguousarray(zmin[i0:i1, j0:j1])
 
 
 def cells(grid: RasterGrid, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
