@@ -90,15 +90,18 @@ def fit_examples(text: str, width: int = EXAMPLE_WIDTH) -> str:
 
 
 def _continued(command: str, width: int, indent: str) -> list[str]:
-    """A shell command cut at spaces into lines of at most ``width``, each but the last ending in `` \\``."""
-    lines, current = [], indent
+    """A shell command cut at spaces into lines of at most ``width``, each but the last ending in `` \\``;
+    a line breaks before an option or a pipe where it can, so that an option stays beside its value."""
+    lines: list[str] = []
+    words: list[str] = []
+    lead = indent
     for word in command.split(" "):
-        if current.strip() and len(current) + 1 + len(word) + 2 > width:
-            lines.append(current + " \\")
-            current = indent + "    " + word
-        else:
-            current = f"{current} {word}" if current.strip() else current + word
-    return lines + [current]
+        if words and len(lead + " ".join([*words, word])) + 2 > width:
+            cut = max((k for k, w in enumerate(words) if k and (w.startswith("-") or w == "|")), default=len(words))
+            lines.append(lead + " ".join(words[:cut]) + " \\")
+            words, lead = words[cut:], indent + "    "
+        words.append(word)
+    return lines + [lead + " ".join(words)]
 
 
 def _fitted_examples(format_help):
