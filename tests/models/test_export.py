@@ -185,7 +185,9 @@ def test_export_runs_a_default_size_tile(fmt, shipped, exported, tmp_path):
     assert prepared.n_points == 500_000
     out = run_alone(fmt, exported[fmt], [prepared], model.cfg.stages, tmp_path)
     want = eager_logits(model, prepared)
-    assert np.abs(out["logits_0"] - want).max() < 1e-3
+    # float32 rounding grows with the logits' size: the shipped model's reach 2.5e3 on this tile (max difference
+    # 0.06 there, 2.4e-5 of it); a wrong operator differs by the logits' own size and flips the argmax
+    assert np.abs(out["logits_0"] - want).max() < 1e-3 + 1e-4 * np.abs(want).max()
     assert (out["logits_0"].argmax(1) == want.argmax(1)).mean() >= 0.999
 
 
