@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from fgcloud.errors import OptionError
 from fgcloud.filtering import Action, FilterRun, NoiseConfig, detect_array, parse_methods, run_filter
 from fgcloud.filtering import detectors as det
-from fgcloud.filtering.inject import KINDS, inject_noise
+from fgcloud.filtering.inject import KINDS, inject_in_box, inject_noise, write_like
 from fgcloud.io import open_cloud
 from tests.conftest import SAMPLE
 
@@ -99,23 +99,12 @@ def test_a_wrong_formula_is_caught(tile, monkeypatch):
     assert recall < 0.95
 
 
-def write_cloud(path, xyz, template):
-    las = laspy.read(template)
-    header = laspy.LasHeader(point_format=las.header.point_format.id, version="1.4")
-    header.scales = las.header.scales
-    header.offsets = np.floor(xyz.min(axis=0))
-    out = laspy.LasData(header)
-    out.x, out.y, out.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    out.classification = np.ones(len(xyz), np.uint8)
-    out.write(path)
-
-
 @pytest.fixture(scope="module")
 def injected_file(tile, tmp_path_factory):
     xyz, _ = tile
     inj = inject_noise(xyz, seed=2)
     path = tmp_path_factory.mktemp("inj") / "injected.laz"
-    write_cloud(path, inj.xyz, SAMPLE)
+    write_like(path, inj.xyz, SAMPLE)
     return path, inj
 
 
@@ -193,12 +182,7 @@ def injected_catalog(tmp_path_factory):
     src = tmp_path_factory.mktemp("catalog")
     for k, p in enumerate(sorted(shared("als/ign/tiles_770500_6277500").glob("*.laz"))):
         las = laspy.read(p)
-        xyz = np.stack([las.x, las.y, las.z], axis=1)
-        o = np.floor(xyz.min(axis=0))
-        inj = inject_noise(xyz - o, seed=k)
-        lo, hi = xyz.min(axis=0) - o, xyz.max(axis=0) - o
-        inside = (inj.kind < 0) | ((inj.xyz[:, :2] >= lo[:2]) & (inj.xyz[:, :2] <= hi[:2])).all(axis=1)
-        write_cloud(src / p.name, inj.xyz[inside] + o, p)
+        write_like(src / p.name, inject_in_box(np.stack([las.x, las.y, las.z], axis=1), seed=k), p)
     return sorted(str(p) for p in src.glob("*.laz"))
 
 

@@ -89,3 +89,27 @@ def inject_noise(xyz: np.ndarray, seed: int = 0, share: float = 0.0005, clusters
         parts.append(pts)
         labels.append(np.full(len(pts), k, np.int8))
     return Injected(np.concatenate(parts), np.concatenate(labels))
+
+
+def inject_in_box(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
+    """The cloud with ``inject_noise``'s points that fall inside its own xy box (a catalog's file keeps its box:
+    a point injected past it would be another file's). xyz : (n, 3) float64 map coordinates; returns (n + m', 3)."""
+    o = np.floor(xyz.min(axis=0))
+    inj = inject_noise(xyz - o, seed=seed)
+    lo, hi = xyz.min(axis=0) - o, xyz.max(axis=0) - o
+    inside = (inj.kind < 0) | ((inj.xyz[:, :2] >= lo[:2]) & (inj.xyz[:, :2] <= hi[:2])).all(axis=1)
+    return inj.xyz[inside] + o
+
+
+def write_like(path, xyz: np.ndarray, template) -> None:
+    """Points (n, 3 map coordinates) as a LAS 1.4 file with the template file's point format and scales, class 1."""
+    import laspy
+
+    las = laspy.read(template)
+    header = laspy.LasHeader(point_format=las.header.point_format.id, version="1.4")
+    header.scales = las.header.scales
+    header.offsets = np.floor(xyz.min(axis=0))
+    out = laspy.LasData(header)
+    out.x, out.y, out.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    out.classification = np.ones(len(xyz), np.uint8)
+    out.write(path)
