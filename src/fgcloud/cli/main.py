@@ -684,8 +684,12 @@ def ground(
     inputs: Inputs,
     output: Output,
     hag: Annotated[bool, typer.Option("--hag", help="Add a height_above_ground dimension (metres, float32).")] = False,
+    hag_as_z: Annotated[bool, typer.Option("--hag-as-z", help="Write the height above the DTM as z (normalised "
+                                           "heights, in the file's z unit; x, y and the rest kept).")] = False,
     classify: Annotated[bool, typer.Option("--classify/--no-classify", help="Set ground points to class 2 (and "
                                            "former ground points to 1).")] = True,
+    plateaus: Annotated[bool, typer.Option("--plateaus/--no-plateaus", help="Take flat areas wider than the window "
+                                           "that step down on all sides for roofs, not ground.")] = True,
     cell: Annotated[Optional[float], typer.Option("--cell", help="DTM cell in metres (default: 1 m, coarser for "
                                                   "sparse clouds).")] = None,
     slope: Annotated[float, typer.Option("--slope", help="SMRF slope (rise over run) of the terrain.")] = 0.15,
@@ -710,6 +714,7 @@ def ground(
     \b
     fgcloud ground city.laz -o ground.laz                    # class 2 on ground points
     fgcloud ground city.laz -o hag.laz --hag --no-classify   # only add height_above_ground
+    fgcloud ground city.laz -o norm.laz --hag-as-z           # z = height above ground
     """
     from fgcloud.ground.run import run_ground
     from fgcloud.runner.stages import ground_config
@@ -725,7 +730,8 @@ def ground(
         return
     if not quiet:
         say(f"fgcloud ground: {rep.points} points, {rep.ground} ground; DTM {rep.raster[0]} x {rep.raster[1]} cells "
-            f"of {rep.cell:g} m")
+            f"of {rep.cell:g} m" + (f", {rep.plateau_cells} under roofs wider than the window" if rep.plateau_cells
+                                    else ""))
 
 
 # -- run: several stages in one pass --------------------------------------------------------------

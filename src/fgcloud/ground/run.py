@@ -35,6 +35,9 @@ class GroundRun:
     """What ``run_ground`` writes, beyond the SMRF parameters."""
 
     hag: bool = False  # add a height_above_ground (float32, metres) dimension
+    #: write the height above the DTM as the points' z (lidR ``normalize_height``, PDAL ``filters.hag_*`` +
+    #: ``ferry``): in the file's z unit, on its z scale and offset; x, y and every other attribute unchanged
+    hag_as_z: bool = False
     classify: bool = True  # set classification (else only --hag)
     keep_classes: tuple[int, ...] = (7, 18)
     force: bool = False
@@ -97,10 +100,13 @@ class GroundStage(Stage):
     name = "ground"
 
     def __init__(self, cfg: GroundConfig, run: GroundRun) -> None:
-        if not run.hag and not run.classify:
-            raise OptionError("nothing to do: --no-classify without --hag")
+        if not run.hag and not run.classify and not run.hag_as_z:
+            raise OptionError("nothing to do: --no-classify without --hag or --hag-as-z")
         self.cfg, self.run_opts = cfg, run
         self.writes = frozenset({"classification"}) if run.classify else frozenset()
+        if run.hag_as_z:  # the points move: a later stage of a pipeline sees the new z, as through a pipe
+            self.writes |= {"z"}
+            self.removes_points = True
         self.keep = np.zeros(256, dtype=bool)
         self.keep[list(run.keep_classes)] = True
         self.rep = GroundReport(config=cfg.to_dict(), run=run.to_dict())
@@ -136,9 +142,25 @@ class GroundStage(Stage):
             cls[(cls == GROUND) & ~ground] = UNCLASSIFIED
             out.classification = cls
             self.rep.ground += int(ground.sum())
-        if self.run_opts.hag:
-            out[HAG_DIM] = self.dtm.height(block["x"], block["y"], block["z"])
+        if self.run_opts.hag or self.run_opts.hag_as_z:
+            hag = self.dtm.height(block["x"], block["y"], block["z"])
+            if self.run_opts.hag:
+                out[HAG_DIM] = hag
+            if self.run_opts.hag_as_z:
+                out.Z = self._z_integers(hag, tiled.factors[k][1], header, tiled.clouds[k].name)
         return out
+
+    @staticmethod
+    def _z_integers(hag: np.ndarray, z_metres_per_unit: float, header, name: str) -> np.ndarray:
+        """The heights as the record's Z integers (the file's unit, scale and offset); refused where they do
+        not fit (a z offset far from 0 with a fine scale)."""
+        scale, offset = float(header.header.scales[2]), float(header.header.offsets[2])
+        ints = np.round((hag.astype(np.float64) / z_metres_per_unit - offset) / scale)
+        info = np.iinfo(np.int32)
+        if len(ints) and (ints.min() < info.min or ints.max() > info.max):
+            raise OptionError(f"{name}: --hag-as-z: heights above ground do not fit its z scale {scale:g} and offset "
+                              f"{offset:g}; translate it to another z offset first")
+        return ints.astype(np.int32)
 
     def report(self) -> dict:
         self.rep.added_dims = [d.name for d in self.added_dims()]
