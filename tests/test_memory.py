@@ -15,10 +15,10 @@ COMMANDS = {
 }
 
 
-def spill_peak(paths, tmp_path, halo: float) -> tuple[int, int]:
-    """(traced peak of the spill's chunk loop, bytes of its candidate map): six IGN tiles (411,318 points) in tiles
-    of 100,000, one chunk. The candidate map (cell -> tiles) is built before tracing: it depends on the grid and
-    the tiles, not on the points."""
+def spill_peak(paths, tmp_path, halo: float, tile_points: int = 100_000) -> tuple[int, int]:
+    """(traced peak of the spill's chunk loop, bytes of its candidate map): six IGN tiles (411,318 points), one
+    chunk. The candidate map (block -> tiles) is built before tracing: it depends on the grid and the tiles, not
+    on the points."""
     import tracemalloc
 
     from fgcloud.io import open_cloud
@@ -28,16 +28,16 @@ def spill_peak(paths, tmp_path, halo: float) -> tuple[int, int]:
     tiled = TiledCloud([open_cloud(p) for p in paths], tmp_path)
     tiled.decode()
     tiled.halo = halo
-    cand = tiled._halo_candidates(split_tiles(tiled.histogram, 100_000))
+    cand = tiled._halo_candidates(split_tiles(tiled.histogram, tile_points))
     tiled._halo_candidates = lambda rects: cand
     tracemalloc.start()
     try:
-        tiled.spill(100_000, halo, chunk_points=500_000)
+        tiled.spill(tile_points, halo, chunk_points=500_000)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
     assert sum(t.n_halo for t in tiled.tiles) > (1.5 * tiled.n_points if halo else -1)
-    return peak, sum(a.nbytes for a in cand)
+    return peak, cand[0].nbytes + cand[1].nbytes
 
 
 def test_the_spill_does_not_grow_with_the_halo(tmp_path):
@@ -54,6 +54,16 @@ def test_the_spill_does_not_grow_with_the_halo(tmp_path):
     narrow, _ = spill_peak(paths, tmp_path / "a", 0.0)
     wide, cand = spill_peak(paths, tmp_path / "b", 28.0)
     assert wide - narrow <= cand + 150 * HALO_PAIRS, (narrow, wide, cand)
+
+
+def test_the_spill_candidate_map_is_per_block_not_per_cell(tmp_path):
+    """The map from the histogram's cells to the tiles whose halo reaches them held every cell of every tile's
+    ring: with a 28 m halo on the IGN grid's 0.25 m cells around tiles of 20,000 points, 26 rings of 10^5 cells,
+    78 MB while it was built, 15 MB kept. Per block of about a quarter of the halo it is a few hundred entries
+    a tile."""
+    paths = sorted(shared("als/ign/tiles_770500_6277500").glob("*.laz"))
+    _, cand = spill_peak(paths, tmp_path, 28.0, tile_points=20_000)
+    assert cand < 1_000_000, cand
 
 
 @pytest.fixture(scope="module")

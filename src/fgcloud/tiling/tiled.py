@@ -534,7 +534,8 @@ class TiledCloud:
         bounds = np.array([r.bounds(grid) for r in rects], dtype=np.float64).reshape(-1, 4)
         for t, r in enumerate(rects):
             cell_tile[r.i0 : r.i1, r.j0 : r.j1] = t
-        ptr, cand = self._halo_candidates(rects)
+        ptr, cand, f = self._halo_candidates(rects)
+        nby = -(-grid.ny // f)
         core_n = np.zeros(n_tiles, dtype=np.int64)
         halo_n = np.zeros(n_tiles, dtype=np.int64)
         paths = [(self.workdir / f"tile_{t:06d}.core", self.workdir / f"tile_{t:06d}.halo") for t in range(n_tiles)]
@@ -550,7 +551,7 @@ class TiledCloud:
                 tile_of = cell_tile[ix, iy]
                 _append_grouped(raw, tile_of, [p for p, _ in paths], core_n)
                 if self.halo > 0 and len(cand):
-                    cell = ix * grid.ny + iy
+                    cell = (ix // f) * nby + iy // f  # the point's block of f x f cells
                     for a, b in _pair_slices(ptr[cell + 1] - ptr[cell]):
                         self._spill_halo(raw[a:b], px[a:b], py[a:b], cell[a:b], tile_of[a:b], ptr, cand, bounds,
                                          [p for _, p in paths], halo_n)
@@ -570,7 +571,7 @@ class TiledCloud:
                     ptr: np.ndarray, cand: np.ndarray, bounds: np.ndarray, paths: list[Path],
                     halo_n: np.ndarray) -> None:
         """Append the points (one slice of a chunk, in order) to the halo file of every candidate tile of their
-        cell (``_halo_candidates``) whose rectangle they lie within ``halo`` of."""
+        block (``cell``: the block's index in ``_halo_candidates``) whose rectangle they lie within ``halo`` of."""
         counts = ptr[cell + 1] - ptr[cell]
         point = np.repeat(np.arange(len(raw)), counts)
         first = np.repeat(ptr[cell] - np.cumsum(counts) + counts, counts)
@@ -613,29 +614,37 @@ class TiledCloud:
                 if inside.any():
                     _append_grouped(block[inside], np.full(int(inside.sum()), t), context_paths, context_n)
 
-    def _halo_candidates(self, rects: list[TileRect]) -> tuple[np.ndarray, np.ndarray]:
-        """CSR map: cell -> tiles whose halo-widened rectangle touches the cell."""
+    def _halo_candidates(self, rects: list[TileRect]) -> tuple[np.ndarray, np.ndarray, int]:
+        """CSR map: block of f x f cells -> tiles whose halo-widened rectangle touches the block; and f.
+
+        Blocks about a quarter of the halo wide, not cells: a tile's ring of cells within a 28 m halo on a grid
+        of 0.25 m cells is 10^5 cells, and 26 tiles made a map of 78 MB; per block it is a few hundred entries.
+        A block gives a point a few more candidate tiles than its cell did; the spill's exact test on the
+        coordinates decides, so the halos are the same points in the same order."""
         grid = self.grid
         # a point at exactly `halo` past the last core cell lies in the cell after the ring's last
         # full cell, hence floor(...) + 1 cells
         reach = int(np.floor((self.halo + HALO_SLACK) / grid.cell)) + 1 if self.halo > 0 else 0
+        f = max(1, reach // 4)
+        nbx, nby = -(-grid.nx // f), -(-grid.ny // f)
         pairs_cell, pairs_tile = [], []
         for t, r in enumerate(rects):
-            i0, i1 = max(r.i0 - reach, 0), min(r.i1 + reach, grid.nx)
-            j0, j1 = max(r.j0 - reach, 0), min(r.j1 + reach, grid.ny)
+            i0, i1 = max(r.i0 - reach, 0) // f, -(-min(r.i1 + reach, grid.nx) // f)
+            j0, j1 = max(r.j0 - reach, 0) // f, -(-min(r.j1 + reach, grid.ny) // f)
             ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
-            inner = (ii >= r.i0) & (ii < r.i1) & (jj >= r.j0) & (jj < r.j1)
+            # blocks wholly inside the core hold none of its halo
+            inner = (ii * f >= r.i0) & ((ii + 1) * f <= r.i1) & (jj * f >= r.j0) & ((jj + 1) * f <= r.j1)
             ring = ~inner
-            pairs_cell.append((ii[ring] * grid.ny + jj[ring]).ravel())
+            pairs_cell.append((ii[ring] * nby + jj[ring]).ravel())
             pairs_tile.append(np.full(int(ring.sum()), t, dtype=np.int64))
         if not pairs_cell:
-            return np.zeros(grid.nx * grid.ny + 1, dtype=np.int64), np.empty(0, dtype=np.int64)
+            return np.zeros(nbx * nby + 1, dtype=np.int64), np.empty(0, dtype=np.int64), f
         cells = np.concatenate(pairs_cell)
         tiles = np.concatenate(pairs_tile)
         order = np.argsort(cells, kind="stable")
-        ptr = np.zeros(grid.nx * grid.ny + 1, dtype=np.int64)
-        np.cumsum(np.bincount(cells, minlength=grid.nx * grid.ny), out=ptr[1:])
-        return ptr, tiles[order]
+        ptr = np.zeros(nbx * nby + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cells, minlength=nbx * nby), out=ptr[1:])
+        return ptr, tiles[order], f
 
     def close(self) -> None:
         """Remove the working folder with every spill, cache and result-column file in it."""
