@@ -77,3 +77,17 @@ def test_examples_are_whole_lines(command):
     for line in shown.splitlines():
         if line.rstrip().endswith("\\"):
             assert len(line) <= 80, line
+
+
+def test_evaluate_tables_at_80_columns(tiny_weights):
+    """evaluate's per-file results: a column per class cut every cell to "0.8…" at 80 columns."""
+    from tests.conftest import FIXTURES, SAMPLE
+
+    files = [FIXTURES / "warsaw_small.las", SAMPLE]
+    res = runner.invoke(app, ["evaluate", *map(str, files), "-w", str(tiny_weights), "--device", "cpu"],
+                        env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    assert "…" not in res.stdout, res.stdout
+    assert all(len(line) <= 80 for line in res.stdout.splitlines()), res.stdout
+    for path in files:
+        assert f"{path.name}: " in res.stdout, res.stdout

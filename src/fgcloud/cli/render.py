@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from rich.console import Console
+from rich.padding import Padding
 from rich.table import Table
 
 # no markup: the text is data (a file's CRS unit "[metre]", a hint "pip install 'fgcloud[open3d]'"), which
@@ -120,14 +123,16 @@ def render_scores(res: dict) -> None:
         c.add_row(name, *[f"{v:,}" for v in row])
     out.print(c)
     if len(res.get("files", [])) > 1:
-        t = Table(title="per file (mIoU over the classes each file has)", title_justify="left")
-        for col in ("file", "source", "points", "pt/m²", "OA", "mIoU", *res["classes"]):
-            t.add_column(col, justify="right")
+        # a line per file, not a table: a column per class made the table wider than a terminal (each cell cut
+        # to "0.8…" at 80 columns), and a file's name cannot wrap in a cell; the JSON has the full paths
+        out.print("per file (mIoU over the classes each file has)")
+        f = lambda v: "-" if v is None or v != v else f"{v:.3f}"  # noqa: E731
         for r in res["files"]:
-            f = lambda v: "-" if v is None or v != v else f"{v:.3f}"  # noqa: E731
-            t.add_row(r["file"], r["source"], f"{r['points']:,}", f"{r['density']:.1f}", f(r["oa"]), f(r["miou"]),
-                      *[f(r["per_class"][n]["iou"]) for n in res["classes"]])
-        out.print(t)
+            ious = ", ".join(f"{n} {f(r['per_class'][n]['iou'])}" for n in res["classes"]
+                             if r["per_class"][n]["iou"] is not None)
+            out.print(Padding(f"{Path(r['file']).name}: {r['points']:,} points ({r['source']} codes), "
+                              f"{r['density']:.1f} pt/m², OA {f(r['oa'])}, mIoU {f(r['miou'])}", (0, 0, 0, 2), expand=False))
+            out.print(Padding(f"IoU {ious or '-'}", (0, 0, 0, 4), expand=False))
 
 
 def plot_confusion(res: dict) -> bytes:
