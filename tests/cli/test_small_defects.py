@@ -229,7 +229,7 @@ def test_l_warnings_are_one_short_line_with_the_details_in_the_report(tmp_path):
 
 
 def test_l_long_warnings_are_shortened_to_one_line():
-    from fgcloud.cli.main import short_line
+    from fgcloud.cli.lines import short_line
 
     long = "x.laz: implausible labels: " + "; ".join(f"figure {i} of the tally is {i / 7:.1%}" for i in range(30))
     short = short_line("fgcloud segment: warning: ", long, report=None)

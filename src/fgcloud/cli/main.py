@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import re
 import signal
 import sys
 from dataclasses import dataclass
@@ -23,7 +22,10 @@ import typer.core
 
 from fgcloud import __version__
 from fgcloud.choices import Action, Backend, CatalogMode, Device, ExportFormat, Method, Statistic, VoxelMode, WriteMode
+from fgcloud.cli import helpformat
+from fgcloud.cli.aliases import network_threads, old_spellings
 from fgcloud.cli.convert import convert_cmd
+from fgcloud.cli.lines import LINE_WIDTH, os_error_line, short_line
 from fgcloud.cli.progress import say, stage_progress
 from fgcloud.errors import FgcloudError, ImplausibleLabels, InputError, OptionError
 from fgcloud.evaluation.protocols import ProtocolName
@@ -44,76 +46,7 @@ typer.core.TyperOption.display_type_rich = _flag_type
 typer.core.TyperArgument.display_type_rich = lambda self, ctx: None if self.metavar else self.display_type(ctx)
 
 
-def _no_mid_word_breaks() -> None:
-    """Help text wraps at spaces only: click's wrapper breaks at hyphens by default, which cuts model names
-    (``fgnet-v0-ign-|dtm``) and options (``--min-|confidence``) across lines."""
-    from typer._click import _textwrap
-
-    class Wrapper(_textwrap.TextWrapper):
-        def __init__(self, *args, **kwargs) -> None:
-            kwargs.update(break_on_hyphens=False, break_long_words=False)
-            super().__init__(*args, **kwargs)
-
-    _textwrap.TextWrapper = Wrapper
-
-
-_no_mid_word_breaks()
-
-#: the width of an example line in help (click indents it by 2, in at most 78 columns)
-EXAMPLE_WIDTH = 76
-
-
-def fit_examples(text: str, width: int = EXAMPLE_WIDTH) -> str:
-    """The examples of a help text (its ``\\b`` blocks, which click never rewraps) fitted to ``width``: a line too
-    wide gets its ``# comment`` on a line of its own above it, and its command cut at spaces with shell
-    continuations (`` \\``), so that a comment is never pushed past the edge or wrapped under the command."""
-    paragraphs = []
-    for para in text.split("\n\n"):
-        lines = para.split("\n")
-        if lines[0].strip() != "\b":
-            paragraphs.append(para)
-            continue
-        fitted = lines[:1]
-        # one style per block: when a comment has to move above its command, all of them do
-        above = any(len(line) > width and " # " in line for line in lines[1:])
-        for line in lines[1:]:
-            command, sep, comment = line.partition(" # ")
-            if len(line) <= width and not (above and sep):
-                fitted.append(line)
-                continue
-            indent = line[: len(line) - len(line.lstrip())]
-            if sep:
-                fitted.append(f"{indent}# {comment.strip()}")
-            fitted += _continued(command.strip(), width, indent)
-        paragraphs.append("\n".join(fitted))
-    return "\n\n".join(paragraphs)
-
-
-def _continued(command: str, width: int, indent: str) -> list[str]:
-    """A shell command cut at spaces into lines of at most ``width``, each but the last ending in `` \\``;
-    a line breaks before an option or a pipe where it can, so that an option stays beside its value."""
-    lines: list[str] = []
-    words: list[str] = []
-    lead = indent
-    for word in command.split(" "):
-        if words and len(lead + " ".join([*words, word])) + 2 > width:
-            cut = max((k for k, w in enumerate(words) if k and (w.startswith("-") or w == "|")), default=len(words))
-            lines.append(lead + " ".join(words[:cut]) + " \\")
-            words, lead = words[cut:], indent + "    "
-        words.append(word)
-    return lines + [lead + " ".join(words)]
-
-
-def _fitted_examples(format_help):
-    def wrapper(self, ctx, formatter):
-        if self.help:
-            self.help = fit_examples(self.help)
-        return format_help(self, ctx, formatter)
-
-    return wrapper
-
-
-typer.core.TyperCommand.format_help = _fitted_examples(typer.core.TyperCommand.format_help)
+helpformat.install()
 
 # Plain (click) help, not rich panels: rich's table gives the names, types and help three columns of
 # whatever width is left and cuts them with an ellipsis (``--min-confiden…``) on an 80-column terminal;
@@ -170,30 +103,8 @@ class StdoutClosed(BaseException):
     """The reader of stdout went away (``| head``). Typer would exit 1; main() exits 141 quietly."""
 
 
-#: the temporary files an output is written to before it is moved onto its name (io/writer.py, the catalog
-#: manifest, export): an error there is an error writing the output
-_PART_FILE = re.compile(r"^\..+\.part$")
 #: the options that name a file a command writes
 _OUTPUT_OPTIONS = ("output", "report", "preview", "plot", "rejected")
-
-
-def os_error_line(exc: OSError, targets: tuple[str, ...] = ()) -> str:
-    """``path: cause`` for an OSError (disk full, read-only folder, permission), on one line. A temporary
-    file's name is replaced by the output it stands for (one of ``targets`` in its folder)."""
-    import errno as errno_names
-
-    cause = exc.strerror or str(exc) or type(exc).__name__
-    code = errno_names.errorcode.get(exc.errno or 0)
-    cause = f"{cause} ({code})" if code else cause
-    if not exc.filename:
-        return cause
-    name = Path(os.fsdecode(exc.filename))
-    if _PART_FILE.match(name.name):
-        folder = name.absolute().parent
-        target = next((t for t in targets if t != "-" and Path(t).absolute().parent == folder), None)
-        return (f"{target}: cannot write it: {cause}" if target else
-                f"{folder}: cannot write an output in this folder: {cause}")
-    return f"{exc.filename}: {cause}"
 
 
 def _targets(kwargs: dict) -> tuple[str, ...]:
@@ -268,41 +179,6 @@ def expand_inputs(inputs: list[str]) -> list[str]:
         else:
             out.append(item)
     return out
-
-
-def deprecated(command: str, old: str, instead: str) -> None:
-    say(f"fgcloud {command}: warning: {old} is deprecated and goes in the next release: {instead}")
-
-
-def network_threads(command: str, jobs: int, threads: int | None) -> int:
-    """The network's CPU threads from ``--jobs`` (-1 and 0: torch's default), or from the old ``--threads``."""
-    from fgcloud.limits import JOBS, Range, check_value
-
-    if threads is not None:
-        check_value("--threads", threads, Range(0, 1024))  # a refusal is the one line
-        deprecated(command, "--threads", "use --jobs (-j)")
-        return threads
-    check_value("--jobs", jobs, JOBS)
-    return max(jobs, 0)
-
-
-def old_spellings(command: str, params: dict, said_by: str | None = None) -> dict:
-    """``params`` with the hidden old spellings of options (kept for one release) folded into the current
-    ones, each noted on stderr: ``filter -m`` (``--sigma``), ``segment --threads`` (``--jobs``) and
-    ``segment --workers`` (tile preparation threads: one, the default, overlaps the network)."""
-    said_by = said_by or command
-    if command == "filter" and "sigma_m" in params:
-        m = params.pop("sigma_m")
-        if m is not None:
-            deprecated(said_by, "-m", "use --sigma")
-            params["sigma"] = m
-    if command == "segment":
-        params["threads"] = network_threads(said_by, params.get("jobs", 0), params.get("threads"))
-        if params.get("workers") is None:
-            params["workers"] = 1
-        else:
-            deprecated(said_by, "--workers", "one thread prepares the next tiles while the network runs")
-    return params
 
 
 def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str], output: str, *, catalog, resume: bool,
@@ -405,63 +281,12 @@ def parse_crop(bounds: str | None, polygon: str | None):
     return parse(bounds, polygon)
 
 
-#: the longest warning or error line: what a terminal shows whole (the details go to --report)
-LINE_WIDTH = 160
-
-
-def _without_last_aside(text: str) -> str:
-    """``text`` less its last top-level `` (...)``, or ``text`` when it has none."""
-    depth, start, last = 0, None, None
-    for i, ch in enumerate(text):
-        if ch == "(":
-            if depth == 0:
-                start = i
-            depth += 1
-        elif ch == ")" and depth:
-            depth -= 1
-            if depth == 0 and start:
-                last = (start, i + 1)
-    if last is None:
-        return text
-    a, b = last
-    return (text[:a].rstrip() + text[b:]).strip()
-
-
 def warn(clouds, command: str, report=None, whole: str | None = None) -> None:
     """Print each input's warnings on stderr, one line each: ``fgcloud CMD: warning: FILE: ...``, at most
     LINE_WIDTH characters; the whole text is in ``report`` (the run's --report) or where ``whole`` says."""
     for cloud in clouds:
         for line in cloud.warnings:
             say(short_line(f"fgcloud {command}: warning: ", line, report, whole=whole))
-
-
-def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: str | None = None) -> str:
-    """``prefix + text + tail`` on one line of at most LINE_WIDTH characters. A longer text loses, in turn:
-    its file's folders, its asides (`` (...)``: a remedy, the training ranges; the last first), its last
-    clauses (``; ...``), the end of its first; what was left out is marked `` …`` and the line says where
-    the whole text is (``report``, else ``whole``), when there is room for it."""
-    text = " ".join(text.split())  # one line, whatever the message held
-
-    def fits(body: str, extra: str = "") -> bool:
-        return len(prefix + body + tail + extra) <= LINE_WIDTH
-
-    if fits(text):
-        return prefix + text + tail
-    head, sep, rest = text.partition(": ")
-    if sep and "/" in head and " " not in head:  # "/long/path/file.laz: ..." -> "file.laz: ..."
-        text = f"{Path(head).name}: {rest}"
-        if fits(text):
-            return prefix + text + tail
-    hint = f" (whole in {Path(report).name})" if report is not None else f" (whole: {whole or '--report FILE'})"
-    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
-        text = shorter
-    while not fits(text, " …") and text.rfind("; ") > text.find(": "):  # never into the file's name
-        text = text[: text.rfind("; ")]
-    if not fits(text, " …"):  # one clause too long: cut at a word, leaving room to say where the rest is
-        budget = LINE_WIDTH - len(prefix + tail + hint) - 2
-        text = text[: text.rfind(" ", 0, budget) if " " in text[:budget] else budget].rstrip(" ;,:(")
-    text += " …"
-    return prefix + text + tail + (hint if fits(text, hint) else "")
 
 
 def _version(value: bool) -> None:
