@@ -21,7 +21,8 @@ import typer
 import typer.core
 
 from fgcloud import __version__
-from fgcloud.choices import Action, Backend, CatalogMode, Device, ExportFormat, Method, Statistic, VoxelMode, WriteMode
+from fgcloud.choices import (Action, Backend, CatalogMode, Device, ExportFormat, GroundMethod, Method, Statistic,
+                             VoxelMode, WriteMode)
 from fgcloud.cli import helpformat
 from fgcloud.cli.aliases import network_threads, old_spellings
 from fgcloud.cli.convert import convert_cmd
@@ -333,6 +334,7 @@ def stats(
     cat city.laz | fgcloud stats --json -     # stdin
     fgcloud stats city.laz --bounds 652000,6862000,652500,6862500   # of a crop
     """
+    from fgcloud.cli.surface import TilerDensity
     from fgcloud.io import open_cloud
     from fgcloud.io.stats import file_stats
 
@@ -350,7 +352,7 @@ def stats(
                     try:
                         if cloud.point_count == 0:
                             raise InputError(cloud.warnings.pop())
-                        results.append(file_stats(cloud, duplicates=duplicates))
+                        results.append(file_stats(cloud, duplicates=duplicates, density=TilerDensity))
                         # what the file is, not the crop's uncompressed copy: its format, header and records
                         h = whole.header
                         results[-1].update({"format": whole.format + (" (COPC)" if whole.is_copc else ""),
@@ -360,7 +362,7 @@ def stats(
                     finally:
                         whole.close()
                 else:
-                    results.append(file_stats(cloud, duplicates=duplicates))
+                    results.append(file_stats(cloud, duplicates=duplicates, density=TilerDensity))
             finally:
                 cloud.close()
             results[-1]["warnings"] = list(cloud.warnings)  # whole, where the line on stderr may be cut
@@ -515,6 +517,8 @@ def ground(
                                            "former ground points to 1).")] = True,
     plateaus: Annotated[bool, typer.Option("--plateaus/--no-plateaus", help="Take flat areas wider than the window "
                                            "that step down on all sides for roofs, not ground.")] = True,
+    method: Annotated[GroundMethod, typer.Option("--method", help="smrf, or csf: the cloth simulation filter (the "
+                                                 "[csf] extra), often better under forest.")] = GroundMethod.smrf,
     cell: Annotated[Optional[float], typer.Option("--cell", help="DTM cell in metres (default: 1 m, coarser for "
                                                   "sparse clouds).")] = None,
     slope: Annotated[float, typer.Option("--slope", help="SMRF slope (rise over run) of the terrain.")] = 0.15,
@@ -540,6 +544,7 @@ def ground(
     fgcloud ground city.laz -o ground.laz                    # class 2 on ground points
     fgcloud ground city.laz -o hag.laz --hag --no-classify   # only add height_above_ground
     fgcloud ground city.laz -o norm.laz --hag-as-z           # z = height above ground
+    fgcloud ground forest.laz -o ground.laz --method csf     # the cloth simulation filter
     """
     from fgcloud.ground.run import run_ground
     from fgcloud.runner.stages import ground_config

@@ -1,10 +1,9 @@
 """``fgcloud stats``: one streaming pass over a file, memory bounded whatever its size.
 
-Density is the one figure every stage uses (``tiling.tiled.histogram_density``): points per m² of the
-occupied area, counted on the tiler's grid over the header's box (in metres, through the CRS units), its
-cells merged until the block holding the median point has at least 16 points, so that a sparse survey is
-not measured on cells smaller than its spacing. It is what ``segment``'s domain warning and the model
-cards quote. Exact duplicates (same integer X, Y, Z) are counted
+Density is measured by the caller's estimator (``density``: the CLI passes the tiler's,
+``tiling.tiled.histogram_density`` on the tiler's grid, which lives above this layer), fed every point's
+xy in metres (through the CRS units) in the same pass: one figure for stats, ``segment``'s domain
+warning and the model cards. Exact duplicates (same integer X, Y, Z) are counted
 through hash buckets spilled to disk (at least 16, and one per 2^19 points of the header's count), so they
 need memory proportional to a bucket only: about 25 MB whatever the file size.
 """
@@ -12,8 +11,10 @@ need memory proportional to a bucket only: about 25 MB whatever the file size.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -44,27 +45,12 @@ class _Range:
         return [self.lo, self.hi] if self.seen else None
 
 
-class _Histogram:
-    """Point counts per xy cell on the tiler's grid (``Grid.covering`` of the header's box, metres from a
-    floored origin), as ``TiledCloud`` counts them: the input of ``histogram_density``."""
+class DensityEstimate(Protocol):
+    """What ``file_stats`` feeds a density estimator: the points' xy in metres, chunk by chunk."""
 
-    def __init__(self, mins: np.ndarray, maxs: np.ndarray, metres: float) -> None:
-        from fgcloud.tiling.plan import Grid
+    def add(self, x: np.ndarray, y: np.ndarray) -> None: ...
 
-        lo, hi = np.asarray(mins[:2], float) * metres, np.asarray(maxs[:2], float) * metres
-        self.metres, self.origin = metres, np.floor(lo)
-        self.grid = Grid.covering(lo - self.origin, hi - self.origin)
-        self.counts = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
-
-    def add(self, x: np.ndarray, y: np.ndarray) -> None:
-        g = self.grid
-        ix, iy = g.cells(x * self.metres - self.origin[0], y * self.metres - self.origin[1])
-        self.counts += np.bincount(ix * g.ny + iy, minlength=g.nx * g.ny).reshape(g.nx, g.ny)
-
-    def density(self) -> float:
-        from fgcloud.tiling.tiled import histogram_density
-
-        return histogram_density(self.counts, self.grid.cell)
+    def value(self) -> float: ...
 
 
 def _open_files_allowed(wanted: int) -> int:
@@ -121,8 +107,12 @@ class _Duplicates:
         return dup
 
 
-def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int = 1_000_000) -> dict:
-    """Statistics of one file, in one streaming pass. See the module docstring for conventions."""
+def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int = 1_000_000,
+               density: Callable[[np.ndarray, np.ndarray], DensityEstimate] | None = None) -> dict:
+    """Statistics of one file, in one streaming pass. See the module docstring for conventions.
+
+    density : made with the header's xy box in metres, ``(mins (2,), maxs (2,))``, and fed the points; None
+        leaves ``density`` null (``density_note``: "not measured")."""
     h = cloud.header
     crs = cloud.crs
     dims = list(h.point_format.dimension_names)
@@ -134,7 +124,9 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
     maxs = np.full(3, -np.inf)
     ranges = {name: _Range() for name in ("intensity", "gps_time", "red", "green", "blue") if name in dims}
     metres = crs.metres_per_unit
-    occupied = _Histogram(np.asarray(h.mins), np.asarray(h.maxs), metres) if metres else None
+    occupied = None
+    if metres and density is not None:
+        occupied = density(np.asarray(h.mins[:2], float) * metres, np.asarray(h.maxs[:2], float) * metres)
     n = 0
     from fgcloud.workdir import WorkFolder
 
@@ -150,11 +142,11 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
             for name, r in ranges.items():
                 r.update(np.asarray(chunk[name]))
             if occupied is not None:
-                occupied.add(x, y)
+                occupied.add(x * metres, y * metres)
             if dup is not None:
                 dup.add(np.asarray(chunk.X), np.asarray(chunk.Y), np.asarray(chunk.Z))
         n_dup = dup.count() if dup is not None else None
-    density = occupied.density() if occupied is not None and n else None
+    measured = occupied.value() if occupied is not None and n else None
     return {
         "file": cloud.name,
         "format": cloud.format + (" (COPC)" if cloud.is_copc else ""),
@@ -172,8 +164,8 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
             "metres_per_unit": crs.metres_per_unit,
             "problem": crs.problem,
         },
-        "density": density,
-        "density_note": None if density is not None else ("no points" if not n else "coordinates in degrees"),
+        "density": measured,
+        "density_note": _density_note(measured, n, metres),
         "classes": {str(c): int(v) for c, v in enumerate(classes) if v},
         "class_names": {str(c): class_name(c) for c, v in enumerate(classes) if v},
         "returns": {str(r): int(v) for r, v in enumerate(returns) if v},
@@ -186,3 +178,12 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
         "generating_software": str(h.generating_software),
         "provenance": provenance.find(list(h.vlrs) + list(h.evlrs or [])),  # fgcloud's VLR (io/provenance.py)
     }
+
+
+def _density_note(measured: float | None, n: int, metres: float | None) -> str | None:
+    """Why ``density`` is null, if it is."""
+    if measured is not None:
+        return None
+    if not n:
+        return "no points"
+    return "coordinates in degrees" if not metres else "not measured"
