@@ -91,6 +91,8 @@ def main() -> None:
     parser.add_argument("--set", default="", help="GroundConfig overrides, e.g. 'window=30,slope=0.2'")
     parser.add_argument("--only", default="", help="comma-separated parts of file names: score only those")
     parser.add_argument("--dtm-change", action="store_true", help="also the DTM without the plateau rule")
+    parser.add_argument("--csf-raster", action="store_true",
+                        help="also `fgcloud ground --method csf` (CSF on the DTM's minimum surface, one cell a particle)")
     args = parser.parse_args()
     if args.only:
         files = [p for p in files if any(part in str(p) for part in args.only.split(","))]
@@ -117,14 +119,19 @@ def main() -> None:
             t = time.perf_counter()
             ground = csf_ground(x, y, z, max(0.5, dtm.cell))
             row["csf"] = {**scores(ground, cls, not_ground), "seconds": time.perf_counter() - t, "resolution": max(0.5, dtm.cell)}
+        if args.csf_raster:
+            t = time.perf_counter()
+            raster = dtm_of_points(x, y, z, replace(cfg, method="csf"), density=density)
+            row["csf_raster"] = {**scores(raster.is_ground(x, y, z, cfg) & last, cls, not_ground),
+                                 "seconds": time.perf_counter() - t}
         rows.append(row)
         csf = f"CSF {row['csf']['iou']:.3f} ({row['csf']['seconds']:.1f} s)" if "csf" in row else ""
         change = (f"  roofs {dtm.plateaus} cells, DTM change mean {row['dtm_change']['mean']:.3f} m "
                   f"(IoU without {row['dtm_change']['ground_iou_without']:.3f})" if args.dtm_change else "")
         print(f"{row['file'][:58]:58s} {density:6.1f} pt/m2 cell {dtm.cell:3.1f}  SMRF {row['smrf']['iou']:.3f} "
               f"(P {row['smrf']['precision']:.3f} R {row['smrf']['recall']:.3f}, {row['smrf']['seconds']:.1f} s)  {csf}"
-              f"{change}", flush=True)
-    for method in ("smrf", "csf"):
+              f"{change}" + (f"  csf raster {row['csf_raster']['iou']:.3f}" if "csf_raster" in row else ""), flush=True)
+    for method in ("smrf", "csf", "csf_raster"):
         for name, keep in (("", lambda r: "labels" not in r), ("ISPRS samples: ", lambda r: "labels" in r)):
             values = [r[method]["iou"] for r in rows if method in r and keep(r)]
             if values:

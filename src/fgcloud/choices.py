@@ -30,6 +30,13 @@ class Method(str, Enum):
     fps = "fps"
 
 
+class GroundMethod(str, Enum):
+    """How ``ground`` makes the DTM: SMRF (the default) or the cloth simulation filter."""
+
+    smrf = "smrf"
+    csf = "csf"
+
+
 class VoxelMode(str, Enum):
     nearest = "nearest"
     first = "first"

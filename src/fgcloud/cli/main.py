@@ -21,8 +21,18 @@ import typer
 import typer.core
 
 from fgcloud import __version__
-from fgcloud.choices import (Action, Backend, CatalogMode, Device, ExportFormat, GroundMethod, Method, Statistic,
-                             VoxelMode, WriteMode)
+from fgcloud.choices import (
+    Action,
+    Backend,
+    CatalogMode,
+    Device,
+    ExportFormat,
+    GroundMethod,
+    Method,
+    Statistic,
+    VoxelMode,
+    WriteMode,
+)
 from fgcloud.cli import helpformat
 from fgcloud.cli.aliases import network_threads, old_spellings
 from fgcloud.cli.convert import convert_cmd

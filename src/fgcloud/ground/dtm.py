@@ -49,6 +49,8 @@ SUPPORT = 1.0
 LOWEST = 3
 #: ``--cell`` at least this many mean point spacings (a quarter: 16 cells per point)
 MIN_CELL_SPACINGS = 0.25
+#: how the DTM is made from the minimum surface
+GROUND_METHODS = ("smrf", "csf")
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,8 @@ class GroundConfig:
     scalar : extra threshold in metres per unit of local DTM slope.
     low_noise : a cell this many metres below its 3 x 3 median is a low outlier, not terrain.
     plateaus : drop elevated plateaus bounded by step edges (roofs wider than the window) from the ground.
+    method : "smrf" (the default) or "csf" (the cloth simulation filter of Zhang et al. 2016, through the
+        ``cloth-simulation-filter`` package, on the same minimum surface: ``csf_surface``).
     """
 
     cell: float | None = None
@@ -71,8 +75,11 @@ class GroundConfig:
     scalar: float = 1.25
     low_noise: float = 2.0
     plateaus: bool = True
+    method: str = "smrf"
 
     def __post_init__(self) -> None:
+        if self.method not in GROUND_METHODS:
+            raise OptionError(f"--method must be one of {', '.join(GROUND_METHODS)} (got {self.method!r})")
         if self.cell is not None and not (self.cell > 0 and math.isfinite(self.cell)):
             raise OptionError(f"--cell must be a positive number of metres (got {self.cell})")
         for name in ("slope", "window", "threshold", "scalar", "low_noise"):
@@ -340,12 +347,38 @@ def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, 
     return fill_empty(ground), objects, plateaus
 
 
+def csf_surface(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The DTM of a minimum surface (NaN = empty cell) by the cloth simulation filter, and its object mask.
+
+    The cloth falls on the cells' lowest points (one point per occupied cell, at the cell's centre, after the
+    same low-outlier removal as SMRF), with a resolution of one cell: the filter's cost and memory follow the
+    raster, not the cloud. Cells whose lowest point lies within ``threshold`` of the cloth are ground; the
+    others are objects, and the DTM is filled under them from the ground cells as SMRF's is.
+    """
+    from fgcloud.ground.csf import csf_ground
+
+    surface = drop_low_outliers(zmin.astype(np.float64), cfg.low_noise)
+    occupied = np.isfinite(surface)
+    objects = np.zeros(surface.shape, dtype=bool)
+    if occupied.sum() < 3:  # nothing to drape: every occupied cell is ground
+        return fill_empty(surface), objects
+    i, j = np.nonzero(occupied)
+    ground = csf_ground(np.c_[(i + 0.5) * cell, (j + 0.5) * cell, surface[i, j]], cell, cfg.threshold)
+    objects[i[~ground], j[~ground]] = True
+    return fill_empty(np.where(objects | ~occupied, np.nan, surface)), objects
+
+
 def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig) -> Dtm:
     """The DTM of a cloud from its minimum surface (``RasterGrid.add`` over every point; inf = empty), or from
     each cell's lowest points (``RasterGrid.empty(LOWEST)``: the supported minimum)."""
     if zmin.ndim == 3:
         zmin = supported_minimum(zmin)
-    z, objects, plateaus = smrf(np.where(np.isfinite(zmin), zmin, np.nan), grid.cell, cfg)
+    surface = np.where(np.isfinite(zmin), zmin, np.nan)
+    if cfg.method == "csf":
+        z, objects = csf_surface(surface, grid.cell, cfg)
+        plateaus = np.zeros_like(objects)
+    else:
+        z, objects, plateaus = smrf(surface, grid.cell, cfg)
     gx, gy = np.gradient(z.astype(np.float64), grid.cell) if min(z.shape) > 1 else (np.zeros_like(z),) * 2
     slope = np.hypot(gx, gy).astype(np.float32)
     return Dtm(grid.x0, grid.y0, grid.cell, z.astype(np.float32), slope, int(objects.sum()), int(plateaus.sum()))

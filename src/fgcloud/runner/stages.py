@@ -62,7 +62,7 @@ def ground_config(p: dict):
 
     check_ranges("ground", p)
     cfg = GroundConfig(cell=p["cell"], slope=p["slope"], window=p["window"], threshold=p["threshold"],
-                       scalar=p["scalar"], plateaus=p.get("plateaus", True))
+                       scalar=p["scalar"], plateaus=p.get("plateaus", True), method=_v(p.get("method", "smrf")))
     run = GroundRun(hag=p["hag"], classify=p["classify"], keep_classes=codes(p["keep_classes"]),
                     hag_as_z=p.get("hag_as_z", False), force=p.get("force", False), tmp_dir=p.get("tmp_dir"))
     return cfg, run

@@ -1,0 +1,85 @@
+"""The cloth simulation filter (Zhang et al. 2016) in a child process: ``ground --method csf``.
+
+The ``cloth-simulation-filter`` package holds the GIL for the whole simulation (minutes on a large raster, so a
+stop signal would wait for it) and prints its progress to the C stdout (which would corrupt a LAS stream on
+stdout). So it runs in a child process of its own, whose stdout goes nowhere, and a stop signal kills it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: lidR's ``csf()`` defaults but the cloth resolution (the raster's cell, given by the caller)
+RIGIDNESS, ITERATIONS, TIME_STEP = 1, 500, 0.65
+#: seconds between two looks at a pending stop signal while the child works
+POLL_S = 0.1
+
+
+def _filter(points: np.ndarray, resolution: float, threshold: float) -> np.ndarray:
+    """The indices of the ground points (run in the child)."""
+    import CSF
+
+    csf = CSF.CSF()
+    csf.params.bSloopSmooth = False
+    csf.params.cloth_resolution = float(resolution)
+    csf.params.rigidness = RIGIDNESS
+    csf.params.interations = ITERATIONS  # (sic: the package's spelling)
+    csf.params.time_step = TIME_STEP
+    csf.params.class_threshold = float(threshold)
+    csf.setPointCloud(np.ascontiguousarray(points, dtype=np.float64))
+    ground, off = CSF.VecInt(), CSF.VecInt()
+    csf.do_filtering(ground, off, False)
+    return np.asarray(ground, dtype=np.int64)
+
+
+def available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("CSF") is not None
+
+
+def csf_ground(points: np.ndarray, resolution: float, threshold: float) -> np.ndarray:
+    """The ground points (a bool mask) of ``points`` (n, 3) metres, by CSF with a cloth of ``resolution`` m.
+
+    The child is ``python -I csf.py FOLDER RESOLUTION THRESHOLD`` (this file, without the package): points in
+    and ground indices out as .npy files in a work folder (removed after); its progress lines are dropped.
+    """
+    import subprocess
+    import sys
+
+    from fgcloud.errors import OptionError
+    from fgcloud.signals import checkpoint
+    from fgcloud.workdir import WorkFolder
+
+    if not available():
+        raise OptionError("--method csf needs the cloth-simulation-filter package: pip install 'fgcloud[csf]'")
+    with WorkFolder() as folder:
+        np.save(folder / "points.npy", np.ascontiguousarray(points, dtype=np.float64))
+        child = subprocess.Popen([sys.executable, "-I", __file__, str(folder), repr(float(resolution)),
+                                  repr(float(threshold))], stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.DEVNULL)
+        try:
+            while child.poll() is None:
+                try:
+                    child.wait(POLL_S)
+                except subprocess.TimeoutExpired:
+                    pass
+                checkpoint()
+        finally:
+            if child.poll() is None:  # interrupted: the simulation stops with us
+                child.kill()
+                child.wait()
+        if child.returncode != 0:
+            raise OptionError(f"the cloth simulation filter failed (exit {child.returncode})")
+        ground = np.load(folder / "ground.npy")
+    mask = np.zeros(len(points), dtype=bool)
+    mask[ground] = True
+    return mask
+
+
+if __name__ == "__main__":
+    import sys
+    from pathlib import Path
+
+    work = Path(sys.argv[1])
+    np.save(work / "ground.npy", _filter(np.load(work / "points.npy"), float(sys.argv[2]), float(sys.argv[3])))
