@@ -452,10 +452,10 @@ class TiledCloud:
         cached = cache_bytes + later <= free
         if not cached:
             for c in filter(needs_cache, self.clouds):
-                c.warnings.append(
-                    f"{c.name}: {self.workdir} has {_gb(free)} free, short of the record cache "
-                    f"({_gb(c.point_count * c.header.point_format.size)}) plus ~{_gb(later)} of spill and results: "
-                    "decoding the file again in each pass (slower; --tmp-dir on a larger disk avoids it)")
+                c.warnings.append(  # what happens first: a warning line longer than the terminal loses its end
+                    f"{c.name}: decoding the file again in each pass, slower: {self.workdir} has {_gb(free)} free, "
+                    f"short of the record cache ({_gb(c.point_count * c.header.point_format.size)}) plus "
+                    f"~{_gb(later)} of spill and results; --tmp-dir on a larger disk avoids it")
         lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
         for k, cloud in enumerate(self.clouds):
             cache = self.workdir / f"records_{k:03d}.bin" if cached and needs_cache(cloud) else None
