@@ -175,6 +175,10 @@ def _(tmp_path):  # both outputs were committed, then exit 2
 
 
 # -- 3, 4, 7, 12, 13, 14, 22a: PLY and LAS <-> PLY ------------------------------------------------------------
+#: a copy of every point into another format (``sample`` at ratio 1, as the reports ran it; ``translate`` came later)
+COPY = ("sample", "-q", "--method", "random", "--ratio", "1")
+
+
 def _ply(path: Path, fields: dict, comments=()) -> Path:
     from tests.io.test_ply import write_ply
 
@@ -197,7 +201,7 @@ def _kept(path: Path, values: np.ndarray) -> bool:
 def _(tmp_path):  # "kept as an extra dimension", but intensity was written as [1234, 4464, 65531], NaN as 0
     values = np.array([1234.5, 70000.0, -5.0, np.nan])
     src = _ply(tmp_path / "i.ply", {"intensity": values})
-    res = fgcloud(tmp_path, "translate", src, "-o", tmp_path / "o.las")
+    res = fgcloud(tmp_path, *COPY, src, "-o", tmp_path / "o.las")
     worked(res)
     assert _kept(tmp_path / "o.las", values), _extra_values(tmp_path / "o.las")
     assert not np.isin(laspy.read(tmp_path / "o.las").intensity, [1234, 4464, 65531]).any()
@@ -209,8 +213,8 @@ def _(tmp_path):  # u2 at 0.01 + 100: 657.45 -> 657; i4 -884.674 -> -884
     from tests.io.test_ply import with_scaled_dims
 
     src = with_scaled_dims(SMALL, tmp_path / "s.las")
-    worked(fgcloud(tmp_path, "translate", tmp_path / "s.las", "-o", tmp_path / "s.ply"))
-    worked(fgcloud(tmp_path, "translate", tmp_path / "s.ply", "-o", tmp_path / "b.las"))
+    worked(fgcloud(tmp_path, *COPY, tmp_path / "s.las", "-o", tmp_path / "s.ply"))
+    worked(fgcloud(tmp_path, *COPY, tmp_path / "s.ply", "-o", tmp_path / "b.las"))
     back = laspy.read(tmp_path / "b.las")
     for name in ("u2_scaled", "i4_scaled"):
         np.testing.assert_array_equal(np.asarray(back[name]), np.asarray(src[name]))
@@ -221,7 +225,7 @@ def _(tmp_path):  # u2 at 0.01 + 100: 657.45 -> 657; i4 -884.674 -> -884
 def _(tmp_path):
     src = _ply(tmp_path / "s.ply", {}, ["fgcloud las_scale 1000 1000 1000"])
     refused(fgcloud(tmp_path, "stats", src), "stats", "s.ply", "las_scale")
-    refused(fgcloud(tmp_path, "translate", src, "-o", tmp_path / "o.las"), "translate", "s.ply", "las_scale")
+    refused(fgcloud(tmp_path, *COPY, src, "-o", tmp_path / "o.las"), "sample", "s.ply", "las_scale")
     nothing_left(tmp_path, tmp_path / "o.las")
 
 
@@ -230,7 +234,7 @@ def _(tmp_path):  # "field 'gps_time' occurs more than once", a traceback
     gps = np.array([1.5, np.nan, 3.0, 4.0])
     scan = np.array([0.5, -1.25, 2.0, 3.75])
     src = _ply(tmp_path / "g.ply", {"gps_time": gps, "scan_angle": scan})
-    worked(fgcloud(tmp_path, "translate", src, "-o", tmp_path / "o.las"))
+    worked(fgcloud(tmp_path, *COPY, src, "-o", tmp_path / "o.las"))
     assert _kept(tmp_path / "o.las", gps) and _kept(tmp_path / "o.las", scan)
     nothing_left(tmp_path)
 
@@ -239,7 +243,7 @@ def _(tmp_path):  # "field 'gps_time' occurs more than once", a traceback
 def _(tmp_path):  # "no field of name red", a traceback
     rgb = {c: np.array([1, 2, 3, 65535], dtype="u2") for c in ("red", "green", "blue")}
     src = _ply(tmp_path / "c.ply", rgb, ["fgcloud point_format 0"])
-    worked(fgcloud(tmp_path, "translate", src, "-o", tmp_path / "o.las"))
+    worked(fgcloud(tmp_path, *COPY, src, "-o", tmp_path / "o.las"))
     np.testing.assert_array_equal(laspy.read(tmp_path / "o.las").red, rgb["red"])
     nothing_left(tmp_path)
 
@@ -253,10 +257,10 @@ for _rel in ("io/autzen_trim.laz", "als/de/isprs/samp21-utm.laz"):
                 pytest.skip(f"../shared/data is absent: needs {rel}")
             crs = laspy.open(src).header.parse_crs()
             ply, back = tmp_path / "a.ply", tmp_path / "b.las"
-            worked(fgcloud(tmp_path, "translate", src, "-o", ply))
+            worked(fgcloud(tmp_path, *COPY, src, "-o", ply))
             for path in (ply, back):
                 if path is back:
-                    worked(fgcloud(tmp_path, "translate", ply, "-o", back))
+                    worked(fgcloud(tmp_path, *COPY, ply, "-o", back))
                 res = fgcloud(tmp_path, "stats", "--json", "--no-duplicates", path)
                 worked(res)
                 assert json.loads(res.stdout)[0]["crs"]["name"] == crs.name
@@ -272,7 +276,7 @@ def _(tmp_path):
     las.add_extra_dims([laspy.ExtraBytesParams("big", "i8")])
     las.x, las.y, las.z = [1.0], [2.0], [3.0]
     las.write(tmp_path / "in.las")
-    refused(fgcloud(tmp_path, "translate", tmp_path / "in.las", "-o", tmp_path / "out.ply"), "translate",
+    refused(fgcloud(tmp_path, *COPY, tmp_path / "in.las", "-o", tmp_path / "out.ply"), "sample",
             "out.ply", "64-bit")
     nothing_left(tmp_path, tmp_path / "out.ply")
 
