@@ -358,7 +358,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
         near = neighbour_lists(entries, width)
         needed = sorted({j for i in todo for j in near[i]})
         t = time.perf_counter()
-        strips = executor.strips([(str(clouds[j].path), entries[j], width, origin, str(work), j, crop,
+        strips = executor.strips(strip_job, [(str(clouds[j].path), entries[j], width, origin, str(work), j, crop,
                                    options.tmp_dir) for j in needed])
         report.strips.update({"files": len(strips), "seconds": time.perf_counter() - t,
                               "points": sum(os.path.getsize(p) // BLOCK_DTYPE.itemsize for p in strips.values())})
@@ -373,7 +373,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
         by_index = {i: c for i, c in enumerate(clouds)}
         try:
             with more_work():  # a file's commit defers a stop signal; it stops the catalog once recorded
-                for result in executor.files(jobs, progress):
+                for result in executor.files(file_job, jobs, progress):
                     cloud = by_index[result["index"]]
                     if result.get("empty"):  # no output for a file with no point inside the crop
                         report.empty.append(result["input"])

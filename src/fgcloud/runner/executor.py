@@ -1,7 +1,7 @@
 """Where a catalog's jobs run: in this process (``LocalExecutor``), or on a Dask cluster (``DaskExecutor``).
 
-Both run the same job functions (``catalog.strip_job``, ``catalog.file_job``) on the same plain-data jobs,
-so outputs are byte-identical whichever runs them. On Dask:
+Both run the job functions they are given (the catalog's ``strip_job`` and ``file_job``) on the same
+plain-data jobs, so outputs are byte-identical whichever runs them. On Dask:
 
 - the client holds no point data: each job opens its own input and its neighbours' strips from the
   filesystem the workers share (the work folder: ``--tmp-dir`` on a shared filesystem for a real
@@ -33,7 +33,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from fgcloud.errors import FgcloudError, OptionError
@@ -46,14 +46,10 @@ STOP_S = 10.0
 class LocalExecutor:
     """Jobs in this process, one after the other."""
 
-    def strips(self, jobs: list[tuple]) -> dict[int, Path]:
-        from fgcloud.runner.catalog import strip_job
-
+    def strips(self, strip_job: Callable, jobs: list[tuple]) -> dict[int, Path]:
         return {job[5]: Path(strip_job(*job)) for job in jobs}  # job[5]: the file's index
 
-    def files(self, jobs: list, progress=None) -> Iterator[dict]:
-        from fgcloud.runner.catalog import file_job
-
+    def files(self, file_job: Callable, jobs: list, progress=None) -> Iterator[dict]:
         for job in jobs:
             yield file_job(job, progress)
 
@@ -97,18 +93,14 @@ class DaskExecutor:
                 raise OptionError(f"--scheduler {scheduler}: cannot reach the scheduler ({exc})") from None
         self.ran: dict[str, list] = {}
 
-    def strips(self, jobs: list[tuple]) -> dict[int, Path]:
-        from fgcloud.runner.catalog import strip_job
-
+    def strips(self, strip_job: Callable, jobs: list[tuple]) -> dict[int, Path]:
         futures = {job[5]: self.client.submit(strip_job, *job, retries=self.retries, pure=False,  # job[5]: the index
                                               key=f"strip-{job[5]}-{time.time_ns()}") for job in jobs}
         for _ in self._completed(list(futures.values())):
             pass
         return {i: Path(f.result()) for i, f in futures.items()}
 
-    def files(self, jobs: list, progress=None) -> Iterator[dict]:
-        from fgcloud.runner.catalog import file_job
-
+    def files(self, file_job: Callable, jobs: list, progress=None) -> Iterator[dict]:
         futures = [self.client.submit(file_job, job, retries=self.retries, pure=False,
                                       key=f"file-{job.index}-{time.time_ns()}") for job in jobs]
         t0, done, points = time.perf_counter(), 0, 0
