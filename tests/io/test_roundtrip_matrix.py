@@ -103,8 +103,6 @@ def through(src: Path, work: Path, a: str, b: str, chunk: int) -> Path:
 @given(cloud=clouds())
 def test_every_format_pair_keeps_records_extra_dims_and_crs(a, b, cloud):
     n, fmt, dims, crs, seed, chunk = cloud
-    if "copc" in (a, b):
-        n = max(n, 2)  # one point: test_a_one_point_copc_reads_back (a known failure)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         src = build(work / "src.las", n, fmt, dims, crs, seed)
@@ -122,9 +120,8 @@ def test_every_format_pair_keeps_records_extra_dims_and_crs(a, b, cloud):
         assert got.to_epsg() is None
 
 
-@pytest.mark.xfail(strict=True, reason="fgcloud's COPC writer gives one point 2 LAZ chunks and its reader refuses "
-                   "more chunks than points ('corrupt LAZ: 2 chunks for 1 points'); laspy reads the file")
 def test_a_one_point_copc_reads_back(tmp_path):
+    """A COPC's chunk table ends with an empty chunk (lazrs): one point is 2 chunks, which the reader refused."""
     build(tmp_path / "one.las", 1, 6, [], None, 0)
     copy_file(tmp_path / "one.las", tmp_path / "one.copc.laz", "copc")
     copy_file(tmp_path / "one.copc.laz", tmp_path / "back.las", "las")

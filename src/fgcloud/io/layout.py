@@ -388,8 +388,8 @@ def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: i
     if n_chunks == 0 or n_chunks > room:
         raise InputError(f"{name}: corrupt LAZ: the chunk table lists {n_chunks:,} chunks; the point data has room "
                          f"for at most {room:,}")
-    if variable:
-        if n_chunks > count:
+    if variable:  # at most one chunk a point, and an empty last one (lazrs's ``done`` after the last node of a COPC)
+        if n_chunks > count + 1:
             raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks for {count:,} points")
         return
     expected = -(-count // chunk_size)
