@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import laspy
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
@@ -71,3 +72,20 @@ def test_no_plateaus_gives_the_plain_smrf_ground(tmp_path):
     on, off = (np.asarray(laspy.read(tmp_path / n).classification) for n in ("on.las", "off.las"))
     roof = truth == 6
     assert (on[roof] == 2).mean() < 0.05 and (off[roof] == 2).mean() > 0.5
+
+
+def test_ground_dtm_writes_the_raster_dtm_and_checks_it_first(tmp_path):
+    pytest.importorskip("rasterio", reason="the [raster] extra")
+    import rasterio
+
+    src = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
+    res = invoke("ground", "-q", src, "-o", tmp_path / "g.laz", "--dtm", tmp_path / "dtm.tif", "--dtm-resolution", "2")
+    assert res.exit_code == 0, res.output
+    res = invoke("raster", "-q", src, "-o", tmp_path / "raster.tif", "--kind", "dtm", "--resolution", "2")
+    assert res.exit_code == 0, res.output
+    with rasterio.open(tmp_path / "dtm.tif") as a, rasterio.open(tmp_path / "raster.tif") as b:
+        assert a.crs == b.crs and a.transform == b.transform and a.res == (2.0, 2.0)
+        np.testing.assert_array_equal(a.read(1), b.read(1))
+    # an existing GeoTIFF without --force: refused before any work, no point output
+    res = invoke("ground", "-q", src, "-o", tmp_path / "again.laz", "--dtm", tmp_path / "dtm.tif")
+    assert res.exit_code != 0 and "dtm.tif" in res.output and not (tmp_path / "again.laz").exists()

@@ -515,6 +515,34 @@ def sample(
 
 
 # -- ground -----------------------------------------------------------------------------------
+def ground_dtm_raster(inputs, path: str, resolution: float, cfg, force: bool, tmp_dir):
+    """``ground --dtm``: check the GeoTIFF's target now; return the step that writes it after the points (the
+    DTM ``fgcloud raster --kind dtm`` gives with the same SMRF or CSF parameters)."""
+    from fgcloud.io import open_clouds
+    from fgcloud.io.reader import STDIO
+    from fgcloud.limits import check as check_ranges
+    from fgcloud.raster.geotiff import require_rasterio
+    from fgcloud.raster.run import RasterConfig, check_raster_target, describe, run_raster
+
+    check_ranges("raster", {"resolution": resolution})
+    names = expand_inputs(inputs)
+    if STDIO in names:
+        raise OptionError("--dtm reads the input a second time: give a file, not stdin")
+    require_rasterio()
+    with open_clouds(names, tmp_dir) as clouds:
+        check_raster_target(path, clouds, None, force)
+
+    def write(quiet: bool) -> None:
+        with open_clouds(names, tmp_dir) as clouds, stage_progress(2 * sum(c.point_count for c in clouds),
+                                                                   quiet) as progress:
+            rep = run_raster(clouds, path, RasterConfig(kind="dtm", resolution=resolution, ground=cfg), force=force,
+                             progress=progress)
+        if not quiet:
+            say(f"fgcloud ground --dtm: {describe(rep)}")
+
+    return write
+
+
 @app.command()
 @cli_errors
 def ground(
@@ -529,6 +557,9 @@ def ground(
                                            "that step down on all sides for roofs, not ground.")] = True,
     method: Annotated[GroundMethod, typer.Option("--method", help="smrf, or csf: the cloth simulation filter (the "
                                                  "[csf] extra), often better under forest.")] = GroundMethod.smrf,
+    dtm: Annotated[Optional[str], typer.Option("--dtm", help="Also write the DTM as a GeoTIFF (.tif; the [raster] "
+                                               "extra); several inputs make one mosaic.")] = None,
+    dtm_resolution: Annotated[float, typer.Option("--dtm-resolution", help="The GeoTIFF's cell, metres.")] = 1.0,
     cell: Annotated[Optional[float], typer.Option("--cell", help="DTM cell in metres (default: 1 m, coarser for "
                                                   "sparse clouds).")] = None,
     slope: Annotated[float, typer.Option("--slope", help="SMRF slope (rise over run) of the terrain.")] = 0.15,
@@ -555,17 +586,22 @@ def ground(
     fgcloud ground city.laz -o hag.laz --hag --no-classify   # only add height_above_ground
     fgcloud ground city.laz -o norm.laz --hag-as-z           # z = height above ground
     fgcloud ground forest.laz -o ground.laz --method csf     # the cloth simulation filter
+    fgcloud ground city.laz -o ground.laz --dtm dtm.tif      # and the DTM as a GeoTIFF
     """
     from fgcloud.ground.run import run_ground
     from fgcloud.runner.stages import ground_config
 
-    params = dict(locals())
+    params = {k: v for k, v in locals().items() if k not in ("dtm", "dtm_resolution")}
     cfg, run = ground_config(params)
+    if dtm is not None:  # the GeoTIFF's target is checked before any work, like the point output's
+        dtm_raster = ground_dtm_raster(inputs, dtm, dtm_resolution, cfg, force, tmp_dir)
     rep = execute("ground", [("ground", params)], inputs, output, catalog=catalog, resume=resume, force=force,
                   tmp_dir=tmp_dir, report=report, tile_points=500_000, quiet=quiet, executor=executor, scheduler=scheduler,
                   retries=retries, crop=parse_crop(bounds, polygon),
                   single=lambda clouds, progress, merge: run_ground(clouds, output, cfg, run, progress=progress,
                                                                     report_path=report, merge=merge))
+    if dtm is not None:
+        dtm_raster(quiet)
     if rep is None:
         return
     if not quiet:
