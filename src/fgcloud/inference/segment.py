@@ -46,7 +46,7 @@ DEFAULT_WEIGHTS = PRETRAINED[DEFAULT].path()  # package data: found after a whee
 def remedy(tiled, domain: dict) -> str:
     """What to try when ``tiled`` is outside ``domain`` (the running model's training ranges): the shipped
     multi-country model when the input lies inside its ranges and it is not the model running."""
-    tune = "fine-tune on a few labelled tiles: fgcloud train --init"
+    tune = "labels may be poor: fine-tune on a few labelled tiles (fgcloud train --init)"
     multi = PRETRAINED["fgnet-v0-multi"]
     if not multi.path().exists():
         return tune
@@ -56,7 +56,7 @@ def remedy(tiled, domain: dict) -> str:
     if not theirs or theirs == domain or domain_check(tiled, theirs)[1]:
         return tune
     lo, hi = theirs["density"]
-    return f"try --weights fgnet-v0-multi, trained on eight countries and {lo:.2g}-{hi:.2g} pt/m2, or {tune}"
+    return f"labels may be poor: try --weights fgnet-v0-multi (eight countries, {lo:.2g}-{hi:.2g} pt/m2)"
 
 
 VEGETATION_BREAKS = (0.5, 1.5)  # metres: low (3) / medium (4) / high (5) vegetation
@@ -260,8 +260,9 @@ class SegmentStage(Stage):
         self.rep.domain, reasons = domain_check(tiled, self.domain)
         if reasons:
             names = ", ".join(c.name for c in tiled.clouds)
+            # short enough for one terminal line with one reason and the remedy (asides go first when shortened)
             tiled.clouds[0].warnings.append(f"{names}: outside the model's training data: {'; '.join(reasons)}; "
-                                            f"labels may be poor ({remedy(tiled, self.domain)})")
+                                            f"{remedy(tiled, self.domain)}")
         if wants_compile(self.run_opts, predictor.device, tiled.n_points, predictor.backend, predictor.model):
             t = time.perf_counter()
             compile_first_levels(predictor.model)
