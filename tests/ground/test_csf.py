@@ -53,3 +53,16 @@ def test_csf_without_the_package_is_a_one_line_error(tmp_path, monkeypatch):
     res = invoke("ground", "-q", shared(FOREST), "-o", tmp_path / "g.laz", "--method", "csf")
     assert res.exit_code != 0 and "pip install 'fgcloud[csf]'" in res.output
     assert not (tmp_path / "g.laz").exists()
+
+
+def test_csf_is_deterministic_and_works_in_the_tmp_dir(tmp_path):
+    """The package's OpenMP loops moved a few points from run to run; one thread in the child does not."""
+    src = shared("als/ign/test_semis_2023_0292_6833_LA93_IGN69.laz")
+    (tmp_path / "work").mkdir()
+    got = []
+    for i in range(2):
+        res = invoke("ground", "-q", src, "-o", tmp_path / f"{i}.laz", "--method", "csf", "--tmp-dir", tmp_path / "work")
+        assert res.exit_code == 0, res.output
+        got.append(np.asarray(laspy.read(tmp_path / f"{i}.laz").classification))
+    assert (got[0] == got[1]).all()
+    assert list((tmp_path / "work").iterdir()) == []  # its arrays were in the run's work folder, removed with it

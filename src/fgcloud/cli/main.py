@@ -550,7 +550,8 @@ def ground(
     output: Output,
     hag: Annotated[bool, typer.Option("--hag", help="Add a height_above_ground dimension (metres, float32).")] = False,
     hag_as_z: Annotated[bool, typer.Option("--hag-as-z", help="Write the height above the DTM as z (normalised "
-                                           "heights, in the file's z unit; x, y and the rest kept).")] = False,
+                                           "heights, in the file's z unit; ground is classified as without it: "
+                                           "add --no-classify to keep every other byte).")] = False,
     classify: Annotated[bool, typer.Option("--classify/--no-classify", help="Set ground points to class 2 (and "
                                            "former ground points to 1).")] = True,
     plateaus: Annotated[bool, typer.Option("--plateaus/--no-plateaus", help="Take flat areas wider than the window "

@@ -7,6 +7,8 @@ stdout). So it runs in a child process of its own, whose stdout goes nowhere, an
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 #: lidR's ``csf()`` defaults but the cloth resolution (the raster's cell, given by the caller)
@@ -38,14 +40,21 @@ def available() -> bool:
     return importlib.util.find_spec("CSF") is not None
 
 
-def csf_ground(points: np.ndarray, resolution: float, threshold: float) -> np.ndarray:
+def csf_ground(points: np.ndarray, resolution: float, threshold: float, workdir=None) -> np.ndarray:
     """The ground points (a bool mask) of ``points`` (n, 3) metres, by CSF with a cloth of ``resolution`` m.
 
     The child is ``python -I csf.py FOLDER RESOLUTION THRESHOLD`` (this file, without the package): points in
-    and ground indices out as .npy files in a work folder (removed after); its progress lines are dropped.
+    and ground indices out as .npy files in a folder of ``workdir`` (the run's work folder, under ``--tmp-dir``;
+    else a work folder of its own), removed after; its progress lines are dropped. One OpenMP thread: the
+    package's parallel loops gave a few points more or fewer from run to run (112,805 / 112,808 / 112,826 ground
+    points on a 1 km IGN tile).
     """
+    import contextlib
+    import os
+    import shutil
     import subprocess
     import sys
+    import tempfile
 
     from fgcloud.errors import OptionError
     from fgcloud.signals import checkpoint
@@ -53,11 +62,19 @@ def csf_ground(points: np.ndarray, resolution: float, threshold: float) -> np.nd
 
     if not available():
         raise OptionError("--method csf needs the cloth-simulation-filter package: pip install 'fgcloud[csf]'")
-    with WorkFolder() as folder:
+    @contextlib.contextmanager
+    def folder_in(base):
+        path = Path(tempfile.mkdtemp(prefix="csf-", dir=base))
+        try:
+            yield path
+        finally:
+            shutil.rmtree(path, ignore_errors=True)
+
+    with folder_in(workdir) if workdir is not None else WorkFolder() as folder:
         np.save(folder / "points.npy", np.ascontiguousarray(points, dtype=np.float64))
         child = subprocess.Popen([sys.executable, "-I", __file__, str(folder), repr(float(resolution)),
                                   repr(float(threshold))], stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.DEVNULL)
+                                 stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
         try:
             while child.poll() is None:
                 try:
@@ -79,7 +96,6 @@ def csf_ground(points: np.ndarray, resolution: float, threshold: float) -> np.nd
 
 if __name__ == "__main__":
     import sys
-    from pathlib import Path
 
     work = Path(sys.argv[1])
     np.save(work / "ground.npy", _filter(np.load(work / "points.npy"), float(sys.argv[2]), float(sys.argv[3])))

@@ -347,7 +347,7 @@ def smrf(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, 
     return fill_empty(ground), objects, plateaus
 
 
-def csf_surface(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+def csf_surface(zmin: np.ndarray, cell: float, cfg: GroundConfig, workdir=None) -> tuple[np.ndarray, np.ndarray]:
     """The DTM of a minimum surface (NaN = empty cell) by the cloth simulation filter, and its object mask.
 
     The cloth falls on the cells' lowest points (one point per occupied cell, at the cell's centre, after the
@@ -363,19 +363,19 @@ def csf_surface(zmin: np.ndarray, cell: float, cfg: GroundConfig) -> tuple[np.nd
     if occupied.sum() < 3:  # nothing to drape: every occupied cell is ground
         return fill_empty(surface), objects
     i, j = np.nonzero(occupied)
-    ground = csf_ground(np.c_[(i + 0.5) * cell, (j + 0.5) * cell, surface[i, j]], cell, cfg.threshold)
+    ground = csf_ground(np.c_[(i + 0.5) * cell, (j + 0.5) * cell, surface[i, j]], cell, cfg.threshold, workdir)
     objects[i[~ground], j[~ground]] = True
     return fill_empty(np.where(objects | ~occupied, np.nan, surface)), objects
 
 
-def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig) -> Dtm:
+def build_dtm(zmin: np.ndarray, grid: RasterGrid, cfg: GroundConfig, workdir=None) -> Dtm:
     """The DTM of a cloud from its minimum surface (``RasterGrid.add`` over every point; inf = empty), or from
     each cell's lowest points (``RasterGrid.empty(LOWEST)``: the supported minimum)."""
     if zmin.ndim == 3:
         zmin = supported_minimum(zmin)
     surface = np.where(np.isfinite(zmin), zmin, np.nan)
     if cfg.method == "csf":
-        z, objects = csf_surface(surface, grid.cell, cfg)
+        z, objects = csf_surface(surface, grid.cell, cfg, workdir)
         plateaus = np.zeros_like(objects)
     else:
         z, objects, plateaus = smrf(surface, grid.cell, cfg)

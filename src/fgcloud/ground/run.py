@@ -85,7 +85,7 @@ def cloud_dtm(tiled: TiledCloud, cfg: GroundConfig, progress: Progress | None = 
                 progress("ground", len(records))
     for block in tiled.context:
         grid.add(zmin, block["x"], block["y"], block["z"])
-    return build_dtm(zmin, grid, cfg)
+    return build_dtm(zmin, grid, cfg, tiled.workdir)
 
 
 def last_return(block: np.ndarray) -> np.ndarray:
