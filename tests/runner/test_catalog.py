@@ -148,3 +148,35 @@ def test_neighbour_lists_equal_comparing_every_pair():
         brute = [[j for j, o in enumerate(entries) if j != i and width > 0 and e.gap(o) <= width]
                  for i, e in enumerate(entries)]
         assert neighbour_lists(entries, width) == brute
+
+
+def test_resume_never_replaces_a_file_the_folder_did_not_get_from_fgcloud(tmp_path):
+    """--resume redoes this folder's own unfinished outputs; an existing file it did not write is refused."""
+    out = tmp_path / "cat"
+    out.mkdir()
+    tiles = grid_tiles()
+    precious = out / tiles[0].name
+    precious.write_bytes(b"precious")
+    res = invoke("ground", "-q", f"{SHARED / GRID}/*.laz", "-o", out, "--resume")
+    assert res.exit_code != 0 and tiles[0].name in res.output and "--force" in res.output
+    assert precious.read_bytes() == b"precious"
+    assert not (out / tiles[1].name).exists() and not (out / ".fgcloud-manifest.json").exists()
+    # a file the folder's last run set out to write (pending in its manifest) is its own: --resume replaces it
+    precious.unlink()
+    assert invoke("ground", "-q", f"{SHARED / GRID}/*.laz", "-o", out).exit_code == 0
+    manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
+    assert manifest["pending"] == [] and len(manifest["files"]) == len(tiles)
+
+
+def test_a_one_file_run_into_a_catalog_folder_keeps_the_other_records(tmp_path):
+    out = tmp_path / "cat"
+    tiles = grid_tiles()
+    assert invoke("ground", "-q", f"{SHARED / GRID}/*.laz", "-o", out).exit_code == 0
+    one = tmp_path / "extra.laz"
+    shutil.copy(tiles[0], one)
+    assert invoke("ground", "-q", one, "-o", f"{out}/").exit_code == 0
+    manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
+    assert set(manifest["files"]) == {t.name for t in tiles} | {"extra.laz"}
+    res = invoke("ground", f"{SHARED / GRID}/*.laz", "-o", out, "--resume", "--report", tmp_path / "r.json")
+    assert res.exit_code == 0, res.output
+    assert len(json.loads((tmp_path / "r.json").read_text())["skipped"]) == len(tiles)  # nothing redone

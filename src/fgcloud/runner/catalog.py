@@ -146,6 +146,9 @@ class Manifest:
     folder: Path
     options: str
     files: dict = field(default_factory=dict)
+    #: outputs a run set out to write (flushed before its work): a later ``--resume`` may replace one of them
+    #: even if the run was killed before recording it, and refuses any other existing file without ``--force``
+    pending: list = field(default_factory=list)
     _written_at: float = field(default=-math.inf, repr=False)
     _write_seconds: float = field(default=0.0, repr=False)
 
@@ -154,10 +157,17 @@ class Manifest:
         path = folder / MANIFEST
         try:
             doc = json.loads(path.read_text())
-            files = doc.get("files", {}) if isinstance(doc, dict) else {}
         except (OSError, ValueError):
-            files = {}
-        return cls(folder, options, files if isinstance(files, dict) else {})
+            doc = {}
+        doc = doc if isinstance(doc, dict) else {}
+        files, pending = doc.get("files", {}), doc.get("pending", [])
+        return cls(folder, options, files if isinstance(files, dict) else {},
+                   [p for p in pending if isinstance(p, str)] if isinstance(pending, list) else [])
+
+    def ours(self, target: str) -> bool:
+        """Whether ``target`` is an output of a run into this folder (recorded, or set out to be written)."""
+        name = Path(target).name
+        return name in self.files or name in self.pending
 
     def done(self, cloud: PointCloud, target: str) -> bool:
         rec = self.files.get(Path(target).name)
@@ -170,8 +180,11 @@ class Manifest:
 
     def record(self, cloud: PointCloud, target: str, size: int, sha256: str) -> None:
         """Note a committed output; the file is rewritten when ``flush`` finds it due."""
-        self.files[Path(target).name] = {**_input_facts(cloud), "options": self.options, "size": size,
-                                         "sha256": sha256, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        name = Path(target).name
+        self.files[name] = {**_input_facts(cloud), "options": self.options, "size": size,
+                            "sha256": sha256, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        if name in self.pending:
+            self.pending.remove(name)
         self.flush(due_only=True)
 
     def flush(self, due_only: bool = False) -> None:
@@ -188,7 +201,7 @@ class Manifest:
         os.umask(mask)
         os.fchmod(fd, 0o666 & ~mask)
         with os.fdopen(fd, "w") as f:
-            f.write(strict_json({"options": self.options, "files": self.files}))
+            f.write(strict_json({"options": self.options, "files": self.files, "pending": self.pending}))
         os.replace(tmp, self.folder / MANIFEST)
         self._written_at = time.perf_counter()
         self._write_seconds = self._written_at - now
@@ -340,7 +353,10 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
     out_dir.mkdir(parents=True, exist_ok=True)
     targets = check_names(clouds, folder)
     entries = index(clouds)
-    manifest = Manifest.load(out_dir, key) if resume else Manifest(out_dir, key)
+    # the folder's records of other files are kept whatever this run does (a one-file run into a catalog's
+    # folder replaced them all, and the next --resume redid every file); only --resume trusts them
+    manifest = Manifest.load(out_dir, key)
+    had_manifest = (out_dir / MANIFEST).exists()
     report = CatalogReport()
     t0 = time.perf_counter()
     todo = []
@@ -349,8 +365,12 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
             report.skipped.append(target)
         else:
             todo.append(i)
-    for i in todo:  # every output is checked before any work, not when its turn comes
-        check_target(targets[i], clouds, options.force or resume)
+    for i in todo:  # every output is checked before any work, not when its turn comes; --resume replaces only
+        # this folder's own outputs (recorded or pending), never a file it did not write
+        check_target(targets[i], clouds, options.force or (resume and manifest.ours(targets[i])))
+    if todo:
+        manifest.pending = sorted(set(manifest.pending) | {Path(targets[i]).name for i in todo})
+        manifest.flush()
     width = strip_width(_stages_for(stage_args), entries)
     origin = tuple(float(v) for v in np.floor([min(e.lo[0] for e in entries), min(e.lo[1] for e in entries), 0.0]))
     report.strips["width_m"] = width
@@ -383,8 +403,10 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                     report.files.append(result)
                     committed()
         finally:  # every committed output is in the manifest, also when the run stops on an error or signal
-            if manifest.files:
+            if manifest.files or had_manifest:
                 manifest.flush()
+            else:  # nothing committed into a folder that had no manifest: leave none behind
+                (out_dir / MANIFEST).unlink(missing_ok=True)
     report.files.sort(key=lambda r: r["index"])
     report.timings["total"] = time.perf_counter() - t0
     report.warnings = [w for c in clouds for w in c.warnings]
