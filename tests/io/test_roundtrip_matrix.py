@@ -32,12 +32,16 @@ PAIRS = list(itertools.product(FORMATS, FORMATS))
 TYPES = ["u1", "i1", "u2", "i2", "u4", "i4"]
 
 
-def crs_without_epsg(lon_0: float, k: float):
-    """A transverse Mercator on GRS80 that no EPSG code names (pyproj finds none)."""
+def tmerc(lon_0: float, k: float):
     from pyproj import CRS
 
-    crs = CRS.from_proj4(f"+proj=tmerc +lat_0=0 +lon_0={lon_0} +k={k} +x_0=500000 +y_0=0 +ellps=GRS80 +units=m "
-                         "+no_defs +type=crs")
+    return CRS.from_proj4(f"+proj=tmerc +lat_0=0 +lon_0={lon_0} +k={k} +x_0=500000 +y_0=0 +ellps=GRS80 +units=m "
+                          "+no_defs +type=crs")
+
+
+def crs_without_epsg(lon_0: float, k: float):
+    """A transverse Mercator on GRS80 that no EPSG code names (pyproj finds none)."""
+    crs = tmerc(lon_0, k)
     assert crs.to_epsg() is None
     return crs
 
@@ -49,8 +53,10 @@ def clouds(draw):
     dims = [(f"d{i}", draw(st.sampled_from(TYPES)), draw(scales),
              draw(st.one_of(st.just(0.0), st.integers(-10**6, 10**6).map(lambda v: v / 1000))))
             for i in range(draw(st.integers(0, 3)))]
+    # (a UTM central meridian with k = 0.9996 is an EPSG code on GRS80: lon_0 33, 0.9996 is EPSG:7805)
     crs = draw(st.one_of(st.none(), st.tuples(st.integers(-1790, 1790).map(lambda v: v / 10),
-                                              st.sampled_from([0.9996, 1.0, 0.99987]))))
+                                              st.sampled_from([0.9996, 1.0, 0.99987]))
+                         .filter(lambda c: tmerc(*c).to_epsg() is None)))
     return n, fmt, dims, crs, draw(st.integers(0, 2**32 - 1)), draw(st.sampled_from([7, 11, 42, 51]))
 
 
