@@ -56,6 +56,28 @@ def _read_header_bytes(f: BinaryIO, name: str) -> bytes:
     return head
 
 
+def check_stream_header(head: bytes, stream: BinaryIO, name: str) -> bytes:
+    """A PLY stream's header, read from ``stream`` after its first bytes ``head`` and checked before the
+    stream is copied to disk (``ply`` and then zeros must not fill it): the bytes read, to be written first."""
+    class _Joined:
+        def __init__(self):
+            self.first = head
+
+        def read(self, n: int) -> bytes:
+            if self.first:
+                out, self.first = self.first, b""
+                return out + stream.read(max(n - len(out), 0))
+            return stream.read(n)
+
+    data = _read_header_bytes(_Joined(), name)
+    lines = data[: data.index(b"end_header")].split(b"\n")
+    if lines[0].strip() != b"ply" or not any(line.split()[:1] == [b"format"] for line in lines):
+        raise InputError(f"{name}: not a valid PLY header (a 'ply' line, then a 'format' line)")
+    if not any(line.split()[:2] == [b"element", b"vertex"] for line in lines):
+        raise InputError(f"{name}: not a point cloud: its PLY header has no 'element vertex' line")
+    return data
+
+
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
               "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 

@@ -210,6 +210,10 @@ def _stdin_to_temp(tmp_dir: str | None = None):
         if len(head) > 25 and head[24] == 1 and head[25] == 4:
             head += sys.stdin.buffer.read(HEADER_BYTES[4] - len(head))
         check_stream_header(head, "<stdin>")
+    else:  # a PLY stream: its header (at most 1 MiB, up to end_header) is read and checked before the copy
+        from fgcloud.io.ply import check_stream_header as check_ply_header
+
+        head = check_ply_header(head, sys.stdin.buffer, "<stdin>")
     folder = WorkFolder(tmp_dir)
     path = folder.__enter__() / "stdin.las"
     try:
