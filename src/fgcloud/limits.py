@@ -74,6 +74,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "window": Range(0, 1000, unit="metres"),
         "threshold": Range(0, 1000, unit="metres"),
         "scalar": Range(0, 1000, unit="metres"),
+        "dtm_resolution": Range(0, METRES, open_lo=True, unit="metres"),  # --dtm's GeoTIFF cell, as raster's
         "retries": RETRIES,
     },
     "segment": {

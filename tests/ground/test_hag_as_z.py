@@ -89,3 +89,9 @@ def test_ground_dtm_writes_the_raster_dtm_and_checks_it_first(tmp_path):
     # an existing GeoTIFF without --force: refused before any work, no point output
     res = invoke("ground", "-q", src, "-o", tmp_path / "again.laz", "--dtm", tmp_path / "dtm.tif")
     assert res.exit_code != 0 and "dtm.tif" in res.output and not (tmp_path / "again.laz").exists()
+
+
+def test_a_run_stage_refuses_dtm_instead_of_ignoring_it(tmp_path):
+    res = invoke("run", "-q", SAMPLE, "-o", tmp_path / "r.laz", "ground", "--dtm", tmp_path / "r.tif")
+    assert res.exit_code == 2 and "fgcloud raster --kind dtm" in res.output
+    assert not (tmp_path / "r.laz").exists() and not (tmp_path / "r.tif").exists()

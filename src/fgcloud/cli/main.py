@@ -524,7 +524,7 @@ def ground_dtm_raster(inputs, path: str, resolution: float, cfg, force: bool, tm
     from fgcloud.raster.geotiff import require_rasterio
     from fgcloud.raster.run import RasterConfig, check_raster_target, describe, run_raster
 
-    check_ranges("raster", {"resolution": resolution})
+    check_ranges("ground", {"dtm_resolution": resolution})
     names = expand_inputs(inputs)
     if STDIO in names:
         raise OptionError("--dtm reads the input a second time: give a file, not stdin")
