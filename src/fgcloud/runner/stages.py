@@ -113,9 +113,7 @@ STAGES = ("filter", "sample", "ground", "segment", "translate")
 COMMAND_ONLY = {("segment", "preview"): "a stage of fgcloud run draws no preview: run fgcloud preview on the "
                                         "output after it",
                 ("ground", "dtm"): "a stage of fgcloud run writes no GeoTIFF: run fgcloud raster --kind dtm on the "
-                                   "input",
-                ("ground", "dtm_resolution"): "a stage of fgcloud run writes no GeoTIFF: run fgcloud raster --kind "
-                                              "dtm on the input"}
+                                   "input"}
 #: options of a standalone command that belong to the whole run in ``fgcloud run``
 RUN_OPTIONS = ("inputs", "output", "force", "tmp_dir", "report", "quiet", "tile_points", "catalog", "resume",
                "executor", "scheduler", "retries", "bounds", "polygon")
