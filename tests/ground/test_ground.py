@@ -113,3 +113,18 @@ def test_ground_runs_on_every_labelled_file(tmp_path):
     for src in files:
         res = invoke("ground", "-q", src, "-o", tmp_path / f"g{src.suffix}", "--hag", "--force")
         assert res.exit_code == 0, (src, res.output)
+
+
+def test_the_support_rule_applies_to_dense_rasters_only():
+    """Dense cells: a lone point 20 m under the rest is noise (skipped). Sparse cells (a few points each, as
+    cell_for makes them): a lone ground point under two canopy returns is the terrain (kept)."""
+    from fgcloud.ground.dtm import supported_minimum
+
+    inf = np.inf
+    dense = np.tile(np.array([0.0, 0.1, 0.2]), (4, 4, 1))
+    dense[1, 1] = [-20.0, 0.0, 0.1]
+    assert supported_minimum(dense)[1, 1] == 0.0
+    sparse = np.full((4, 4, 3), inf)
+    sparse[..., 0] = 0.0  # every cell one point ...
+    sparse[1, 1] = [0.0, 15.0, 15.3]  # ... and one ground point under a pair of canopy returns
+    assert supported_minimum(sparse)[1, 1] == 0.0

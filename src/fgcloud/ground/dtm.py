@@ -6,9 +6,11 @@
    ground, as multipath returns) puts noise in a third of a dense survey's cells; with a plain minimum some
    3 x 3 medians below were noise too, one surviving noise cell was enough for the opening to take the
    terrain round it for objects, and the DTM sank 23 m: every point looked elevated (issue #28's robustness
-   matrix). Ground comes in groups of points; a noise point rarely has a second within 1 m. The price, on
-   the 33 labelled files of docs/ground.md: mean ground IoU 0.853 -> 0.850, most of it on the sparse IGN
-   forest tile (0.20 -> 0.13), where a lone ground point under a pair of canopy points is skipped.
+   matrix). Ground comes in groups of points; a noise point rarely has a second within 1 m. Only on a dense
+   raster (``DENSE_CELLS`` of the occupied cells hold ``LOWEST`` points; session 13): on a sparse one a lone
+   ground point under a pair of canopy returns was skipped (the sparse IGN forest tile's ground IoU 0.20 ->
+   0.13), and the plain minimum with the outlier drop below keeps low noise out there (tested under
+   ``low1`` on four sparse and two dense files).
    Isolated low points (a cell more than ``low_noise`` metres below the median of
    its 3 x 3 neighbourhood, e.g. multipath returns) are dropped first: one of them would pull the
    whole opening down.
@@ -47,6 +49,8 @@ MAX_CELLS = 10_000_000
 SUPPORT = 1.0
 #: the lowest points kept per cell for the supported minimum
 LOWEST = 3
+#: share of the occupied cells that must hold ``LOWEST`` points for the support rule to apply (a dense raster)
+DENSE_CELLS = 0.8
 #: ``--cell`` at least this many mean point spacings (a quarter: 16 cells per point)
 MIN_CELL_SPACINGS = 0.25
 #: how the DTM is made from the minimum surface
@@ -289,8 +293,16 @@ def drop_low_outliers(zmin: np.ndarray, depth: float) -> np.ndarray:
 
 def supported_minimum(lowest: np.ndarray, support: float = SUPPORT) -> np.ndarray:
     """(nx, ny) surface of an (nx, ny, k) stack of each cell's k lowest points (ascending, inf = none): the lowest
-    point with the next within ``support`` metres above it, else the lowest (module docstring)."""
+    point with the next within ``support`` metres above it, else the lowest (module docstring).
+
+    Only where the raster is dense (``DENSE_CELLS`` of its occupied cells hold k points): on a sparse one (a few
+    points a cell, as ``cell_for`` makes it) a lone ground point under two canopy returns is the cell's terrain,
+    and the plain minimum with ``drop_low_outliers`` is kept (the sparse IGN forest tile's ground at a median
+    4.8 m under the DTM, 76% of its ground points demoted, otherwise)."""
     out = lowest[..., 0].copy()
+    occupied = np.isfinite(out)
+    if not occupied.any() or np.isfinite(lowest[..., -1]).sum() < DENSE_CELLS * occupied.sum():
+        return out
     found = np.zeros(out.shape, dtype=bool)
     for i in range(lowest.shape[-1] - 1):
         with np.errstate(invalid="ignore"):  # inf - inf in cells with fewer points
