@@ -141,8 +141,8 @@ def class_sources() -> dict[str, dict[int, str]]:
 
 
 def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
-    """Class codes from an option's comma-separated text (``"2,6"``); () for none."""
-    if not text:
+    """Class codes from an option's comma-separated text (``"2,6"``); () for ``""`` or ``"none"``."""
+    if not text or text.strip().lower() == "none":
         return ()
     try:
         out = tuple(int(c) for c in text.split(",") if c.strip())

@@ -128,3 +128,21 @@ def test_the_support_rule_applies_to_dense_rasters_only():
     sparse[..., 0] = 0.0  # every cell one point ...
     sparse[1, 1] = [0.0, 15.0, 15.3]  # ... and one ground point under a pair of canopy returns
     assert supported_minimum(sparse)[1, 1] == 0.0
+
+
+def test_water_and_bridge_labels_are_never_made_ground_by_default(tmp_path):
+    """A producer's water (9) and bridge deck (17) lie at terrain level: SMRF would call them ground. They keep
+    their class by default, beside noise; ``--keep-classes none`` lets SMRF make any point ground."""
+    las = laspy.read(SAMPLE)
+    cls = np.asarray(las.classification).copy()
+    marked = (cls == 2) & (np.arange(len(cls)) % 5 == 0)
+    cls[marked] = np.where(np.arange(marked.sum()) % 2, 9, 17)
+    las.classification = cls
+    src = tmp_path / "wb.laz"
+    las.write(src)
+    res = invoke("ground", "-q", src, "-o", tmp_path / "d.laz")
+    assert res.exit_code == 0, res.output
+    assert np.array_equal(np.asarray(laspy.read(tmp_path / "d.laz").classification)[marked], cls[marked])
+    res = invoke("ground", "-q", src, "-o", tmp_path / "n.laz", "--keep-classes", "none")
+    assert res.exit_code == 0, res.output
+    assert (np.asarray(laspy.read(tmp_path / "n.laz").classification)[marked] == 2).mean() > 0.9

@@ -175,3 +175,26 @@ def test_out_of_domain_input_warns_once_and_reports_it(tmp_path):
     # inside the domain: no warning
     res = runner.invoke(app, ["segment", "-q", str(SAMPLE), "-o", str(tmp_path / "s.laz"), "--weights", str(weights)])
     assert res.exit_code == 0 and "outside the model's training data" not in res.stderr
+
+
+def test_noise_keeps_its_class_by_default(tmp_path, tiny_weights):
+    """The network has no noise class: the 7 / 18 that ``fgcloud filter`` (or a producer) wrote survive a
+    ``segment`` unless the user says ``--keep-classes none``."""
+    las = laspy.read(SAMPLE)
+    cls = np.asarray(las.classification).copy()
+    noise = np.zeros(len(cls), dtype=bool)
+    noise[::97] = True
+    cls[noise] = np.where(np.arange(noise.sum()) % 2, 7, 18)
+    las.classification = cls
+    src = tmp_path / "noisy.laz"
+    las.write(src)
+    out = {}
+    for name, extra in (("default", []), ("none", ["--keep-classes", "none"])):
+        path = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(src), "-o", str(path), "-w", str(tiny_weights), "--device", "cpu",
+                                  "-q", *extra])
+        assert res.exit_code == 0, res.output
+        out[name] = np.asarray(laspy.read(path).classification)
+    assert np.array_equal(out["default"][noise], cls[noise])
+    assert not np.isin(out["none"][noise], (7, 18)).any()  # the network's classes only
+    assert np.array_equal(out["default"][~noise], out["none"][~noise])

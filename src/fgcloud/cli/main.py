@@ -567,7 +567,8 @@ def ground(
     window: Annotated[float, typer.Option("--window", help="SMRF largest object radius, metres.")] = 18.0,
     threshold: Annotated[float, typer.Option("--threshold", help="Metres from the DTM for a point to be ground.")] = 0.5,
     scalar: Annotated[float, typer.Option("--scalar", help="Extra threshold, metres per unit of DTM slope.")] = 1.25,
-    keep_classes: Annotated[str, typer.Option("--keep-classes", help="Codes never made ground (noise).")] = "7,18",
+    keep_classes: Annotated[str, typer.Option("--keep-classes", help="Codes never made ground: noise (7, 18), "
+                                              "water (9), bridge deck (17); 'none' for none.")] = "7,9,17,18",
     catalog: CatalogOpt = None,
     resume: ResumeOpt = False,
     executor: ExecutorOpt = ExecutorChoice.local,
@@ -616,7 +617,7 @@ RUN_HELP = """Chain stages in one pass: one decode, one tiling, one write (the s
 
 \b
 fgcloud run IN... -o OUT [run options] STAGE [options] [STAGE [options]]...
-fgcloud run city.laz -o labels.laz filter --action classify segment --keep-classes 7,18
+fgcloud run city.laz -o labels.laz filter segment
 fgcloud run city.laz -o clean.laz ground --hag filter --density-dim nr
 fgcloud run --pipeline pipeline.toml city.laz -o labels.laz
 
@@ -926,7 +927,8 @@ def segment(
     write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
     probabilities: Annotated[bool, typer.Option("--probabilities", help="Add confidence and per-class probability extra dimensions.")] = False,
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Only overwrite where the model's confidence is at least this.")] = 0.0,
-    keep_classes: Annotated[Optional[str], typer.Option("--keep-classes", help="Leave points of these codes untouched, e.g. 7,18.")] = None,
+    keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched (the "
+                                              "network has no noise class); 'none' relabels every point.")] = "7,18",
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
     halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
     workers: Annotated[Optional[int], typer.Option("--workers", hidden=True, help="Deprecated: CPU threads "
@@ -965,7 +967,7 @@ def segment(
     \b
     fgcloud segment city.laz -o labels.laz                  # shipped weights, CUDA if available
     fgcloud segment city.laz -o labels.laz --write extra-dim --probabilities
-    fgcloud filter city.laz -o - --action classify | fgcloud segment - -o labels.laz --keep-classes 7,18
+    fgcloud filter city.laz -o - | fgcloud segment - -o labels.laz
     fgcloud segment tiles/ -o labelled/ --executor dask --scheduler tcp://host:8786
     fgcloud segment city.laz -o labels.laz --preview labels.png --bounds 652000,6862000,652500,6862500
     """

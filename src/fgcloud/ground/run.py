@@ -6,8 +6,8 @@ ground. No tiles are needed: the raster is the only state shared between points,
 cannot depend on tiling or chunking (tested).
 
 Classification: ground points become 2; points that were 2 and are not ground become 1
-(unclassified); every other point keeps its class. Points of ``keep_classes`` (noise 7 and 18 by
-default) are never made ground, and neither is a return that is not the last of its pulse (a
+(unclassified); every other point keeps its class. Points of ``keep_classes`` (noise 7 and 18,
+water 9 and bridge deck 17 by default) are never made ground, and neither is a return that is not the last of its pulse (a
 pulse that went on after it did not stop on the ground; PDAL's SMRF default too).
 """
 
@@ -39,7 +39,7 @@ class GroundRun:
     #: ``ferry``): in the file's z unit, on its z scale and offset; x, y and every other attribute unchanged
     hag_as_z: bool = False
     classify: bool = True  # set classification (else only --hag)
-    keep_classes: tuple[int, ...] = (7, 18)
+    keep_classes: tuple[int, ...] = (7, 9, 17, 18)  # noise, water, bridge deck: never made ground
     force: bool = False
     tmp_dir: str | None = None
 

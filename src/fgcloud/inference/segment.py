@@ -72,7 +72,7 @@ class SegmentRun:
     write: str = "classification"  # or "extra-dim"
     probabilities: bool = False
     min_confidence: float = 0.0
-    keep_classes: tuple[int, ...] = ()
+    keep_classes: tuple[int, ...] = (7, 18)  # noise keeps its class: the network has no noise class
     split_vegetation: bool = True
     workers: int = 1
     prefetch: int = 2
