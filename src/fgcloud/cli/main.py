@@ -180,7 +180,11 @@ def expand_inputs(inputs: list[str]) -> list[str]:
         elif Path(item).is_dir():
             found = sorted(str(p) for p in Path(item).iterdir() if p.is_file() and p.suffix.lower() in (".las", ".laz", ".ply"))
             if not found:
-                raise InputError(f"{item}: a folder with no .las, .laz or .ply file")
+                deeper = any(p.is_file() and p.suffix.lower() in (".las", ".laz", ".ply")
+                             for sub in Path(item).iterdir() if sub.is_dir() for p in sub.iterdir())
+                hint = (f" (its subfolders have some: subfolders are not searched; give '{Path(item) / '**' / '*.la[sz]'}'"
+                        " in quotes for all of them)") if deeper else ""
+                raise InputError(f"{item}: a folder with no .las, .laz or .ply file{hint}")
             out += found
         elif any(ch in item for ch in "*?[") and not Path(item).exists():
             found = sorted(glob.glob(item, recursive=True))
@@ -204,6 +208,8 @@ def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str],
     from fgcloud.runner.catalog import options_key, run_catalog
     from fgcloud.runner.pipeline import PipelineOptions
 
+    if not output.strip():  # -o "$OUT" with OUT unset named the current folder: a catalog run into it
+        raise OptionError(f"-o {output!r}: an empty output path; give a file, a folder, or - for stdout")
     paths = expand_inputs(inputs)
     # a trailing slash says "a folder", as -o does for several inputs: one input then goes into it by its name
     mode = _v(catalog) or ("per-file" if len(paths) > 1 or names_folder(output) else None)

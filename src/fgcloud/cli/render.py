@@ -21,6 +21,17 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _range(name: str, v) -> str:
+    """A dimension's min, max: integers as integers (intensity, colours), and colours that are all zero said so."""
+    if not v:
+        return "-"
+    if all(float(x).is_integer() for x in v):
+        if name in ("red", "green", "blue", "nir") and not any(v):
+            return "0 (all zero: no colour recorded)"
+        return ", ".join(f"{int(x):,}" for x in v)
+    return _fmt(v)
+
+
 def render_stats(r: dict) -> None:
     """One file's statistics as two tables: a summary, then classes."""
     t = Table(title=r["file"], show_header=False, title_justify="left")
@@ -43,7 +54,7 @@ def render_stats(r: dict) -> None:
         ("density", density),
         ("returns", ", ".join(f"{k}: {v:,}" for k, v in r["returns"].items()) or "-"),
     ]
-    rows += [(f"{name} range", _fmt(v) if v else "-") for name, v in r["ranges"].items()]
+    rows += [(f"{name} range", _range(name, v)) for name, v in r["ranges"].items()]
     rows += [("extra dims", ", ".join(r["extra_dims"]) or "-"), ("VLRs / EVLRs", f"{r['vlrs']} / {r['evlrs']}"),
              ("duplicates", "-" if r["duplicates"] is None else f"{r['duplicates']:,}")]
     rows += _provenance_rows(r)

@@ -222,6 +222,8 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud | str | os.Path
             raise OutputError("-: standard output is an input file; refusing to overwrite it")
         return
     label = f"{what} {target}" if what else str(target)
+    if not str(target).strip():  # Path("") is the current folder
+        raise OutputError(f"{label!r}: an empty output path; give a file, a folder, or - for stdout")
     path = Path(target)
     if path.is_symlink():
         # replacing the link would surprise whoever made it, and a plotting library writes through it

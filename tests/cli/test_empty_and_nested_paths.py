@@ -1,0 +1,54 @@
+"""Reviewer findings of session 13: `-o "$OUT"` with OUT unset, a folder whose files are in subfolders, stats ranges."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from tests.conftest import FIXTURES
+
+runner = CliRunner()
+SMALL = FIXTURES / "warsaw_small.las"
+
+
+@pytest.mark.parametrize("command", [["filter"], ["sample", "--ratio", "0.5"], ["translate"], ["run", "-", "filter"]])
+@pytest.mark.parametrize("empty", ["", "  "])
+def test_an_empty_output_is_refused_and_nothing_is_written(tmp_path, monkeypatch, command, empty):
+    """``-o ''`` was the current folder: a catalog run wrote the file and a manifest into it."""
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(SMALL, tmp_path / "in.las")
+    args = [command[0], "in.las", "-o", empty, *command[1:]]
+    if command[0] == "run":
+        args = ["run", "in.las", "-o", empty, *command[2:]]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert "an empty output path" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert sorted(os.listdir(tmp_path)) == ["in.las"]
+
+
+def test_a_folder_of_subfolders_says_how_to_take_them(tmp_path):
+    (tmp_path / "a").mkdir()
+    shutil.copy(SMALL, tmp_path / "a" / "one.las")
+    res = runner.invoke(app, ["stats", str(tmp_path)])
+    assert res.exit_code == 2 and "subfolders are not searched" in res.stderr and "**" in res.stderr, res.output
+    res = runner.invoke(app, ["stats", "--json", "--no-duplicates", f"{tmp_path}/**/*.la[sz]"])
+    assert res.exit_code == 0 and "one.las" in res.stdout, res.output
+    (tmp_path / "b").mkdir()
+    res = runner.invoke(app, ["stats", str(tmp_path / "b")])
+    assert res.exit_code == 2 and "not searched" not in res.stderr and "no .las" in res.stderr
+
+
+def test_stats_prints_integer_ranges_as_integers_and_says_when_colour_is_absent():
+    from tests.conftest import SAMPLE
+
+    res = runner.invoke(app, ["stats", "--no-duplicates", str(SAMPLE)])
+    assert res.exit_code == 0, res.output
+    rows = {line.split("│")[1].strip(): line.split("│")[2].strip() for line in res.stdout.splitlines()
+            if line.count("│") >= 3}
+    assert rows["intensity range"] == "64, 2,562"  # the shipped IGN sample
+    assert rows["red range"] == "0 (all zero: no colour recorded)"
+    assert "." in rows["gps_time range"]
