@@ -168,6 +168,7 @@ def test_g_model_load_is_reported_apart(tmp_path, tiny_weights):
     assert "model load" in line and "per 1e5 points" in line, line
     doc = json.loads(report.read_text())
     assert "load_model" in doc["timings_s"] and "load_model" not in doc["seconds_per_1e5"]
+    assert doc["timings_s"]["total"] >= doc["timings_s"]["load_model"]  # the model loads inside the run's time
 
 
 # -- h. an unwritable folder names the target -------------------------------------------------------

@@ -176,6 +176,7 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
     ``context(origin)`` gives a catalog's neighbouring points (block coordinates for ``origin``),
     used as halo context by the first segment's tiles (``context_margin``: how far they reach).
     """
+    t0 = time.perf_counter()  # "total" covers the checks too: a stage's model loads in them (output_header)
     if not stages:
         raise OptionError("no stage to run")
     if options.merge:
@@ -193,7 +194,6 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
     for c in clouds:
         output_header(c, added, next((s.name_hint() for s in stages if s.name_hint()), ""))
     report = PipelineReport(inputs=[c.name for c in clouds], outputs=targets + [t for _, ts in side for t in ts])
-    t0 = time.perf_counter()
     with run as job, provenance.stages(stages):  # outputs name the model a stage ran
         current = list(clouds)
         parts = segments(stages)
