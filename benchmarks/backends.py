@@ -2,7 +2,7 @@
 ``nn.fused``), the torch layer unfused, torch.compile,
 onnxruntime (CPU execution provider; the export time is measured apart).
 
-    python benchmarks/backends.py --points 1000000 --repeat 3 > benchmarks/results/backends_1e6.json
+    python benchmarks/backends.py --points 1000000 --repeat 3 > backends.json   # docs/export.md: results/backends_1e6_session9.json
 
 Each backend runs in its own process (``--one NAME``): ``fgcloud.bench.pipeline.run`` with the stages
 prepare, network and total (``fgcloud benchmark``'s figures: seconds per 10^5 points, medians of

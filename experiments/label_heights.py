@@ -1,6 +1,6 @@
 """Is "ground" the same thing in every training source? Heights of the labels above each file's DTM.
 
-    python benchmarks/label_heights.py [--config configs/multi-country-ft3.toml]
+    python experiments/label_heights.py [--config experiments/configs/multi-country-ft3.toml]
 
 For each training and validation file of the config: its ground-labelled points, the share of them 0.15-0.5 m
 above the file's SMRF DTM, its vegetation points below 0.5 m, and the share of ground among the labelled points
@@ -23,7 +23,7 @@ from fgcloud.training.trainer import load_config, load_labelled  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", type=Path, default=REPO / "configs" / "multi-country-ft3.toml")
+    ap.add_argument("--config", type=Path, default=REPO / "experiments" / "configs" / "multi-country-ft3.toml")
     args = ap.parse_args()
     cfg = load_config(args.config)
     cmap = ClassMap.from_dict(cfg.class_map)

@@ -1,12 +1,12 @@
 """AdaBN on the validation files: does recomputing BatchNorm statistics on each file (no labels) help transfer?
 
-    python benchmarks/adabn.py WEIGHTS CONFIG [NAME_PART]
+    python experiments/adabn.py WEIGHTS CONFIG [NAME_PART]
 
 For each validation file of CONFIG (or those whose path contains NAME_PART): its mIoU with the stored
 statistics, then with every BatchNorm's statistics recomputed over one inference pass of that file (the
 torch layer, BatchNorm in train mode with a cumulative average), one JSON line each. Session 11, with
 fgnet-v0-multi: lower on four of the five files it was run on, +0.001 on the fifth
-(benchmarks/results/compare/session11_adabn.jsonl; weights/README.md, training runs).
+(experiments/results/compare/session11_adabn.jsonl; weights/README.md, training runs).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Scores of one or more weights files on every labelled ALS file of ../shared/data, file by file.
 
-    python benchmarks/eval_density.py [--weights W ...] [--json OUT]
+    python experiments/eval_density.py [--weights W ...] [--json OUT]
 
 For each file: its density (points per m² over occupied cells, as the tiling computes it), OA,
 IoU of ground / vegetation / building (NaN where the file has none) and their mean over the

@@ -1,8 +1,8 @@
 """The model card's comparison runs, at one short training budget, reproducibly.
 
-    python benchmarks/compare.py [RUN ...]      # default: all; logs in benchmarks/results/compare/
+    python experiments/compare.py [RUN ...]      # default: all; logs in experiments/results/compare/
 
-Runs (each 4 epochs x 50 steps x 4 crops of 8,192 points, configs/ign-aerial-short.toml):
+Runs (each 4 epochs x 50 steps x 4 crops of 8,192 points, experiments/configs/ign-aerial-short.toml):
   v0, v1            FG-Net-v0 (global attention) vs v1 (none), 100% of the labels
   lf10, lf01        v0 on 10% / 1% of the labels (--label-fraction)
   autzen_ft         the shipped weights fine-tuned on Autzen's west half (lr 1e-3), validated on the east half
@@ -23,8 +23,8 @@ import laspy
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-SHORT = REPO / "configs" / "ign-aerial-short.toml"
-OUT = REPO / "benchmarks" / "results" / "compare"
+SHORT = REPO / "experiments" / "configs" / "ign-aerial-short.toml"
+OUT = REPO / "experiments" / "results" / "compare"
 RUNS = REPO / "runs"
 AUTZEN = REPO.parent / "shared" / "data" / "als" / "pdal" / "autzen_class.las"
 
@@ -44,9 +44,9 @@ def autzen_halves() -> tuple[Path, Path]:
 
 def config(name: str, model: str = "fgnet-v0", lr: float | None = None,
            data: tuple[Path, Path] | None = None) -> Path:
-    text = SHORT.read_text().replace('"../../shared/data', f'"{REPO.parent / "shared" / "data"}')
+    text = SHORT.read_text().replace('"../../../shared/data', f'"{REPO.parent / "shared" / "data"}')
     text = text.replace('name = "fgnet-v0"', f'name = "{model}"')
-    text = text.replace('out_dir = "../runs/short-v0"', f'out_dir = "{RUNS / ("compare-" + name)}"')
+    text = text.replace('out_dir = "../../runs/short-v0"', f'out_dir = "{RUNS / ("compare-" + name)}"')
     if lr is not None:
         text = text.replace("lr = 0.002\n", f"lr = {lr}\n")
     if data is not None:

@@ -1,5 +1,5 @@
 # Per-file agreement of --backend onnx with torch (pred_class, confidence) on four real ALS files:
-#   bash benchmarks/onnx_agreement.sh > benchmarks/results/onnx_agreement.txt
+#   bash experiments/onnx_agreement.sh > experiments/results/onnx_agreement.txt
 set -e
 here=$(cd "$(dirname "$0")" && pwd)
 cd "${TMPDIR:-/tmp}"

@@ -1,7 +1,7 @@
 """fgcloud's eigen-feature kernel (``models.inputs._eigen_kernel``) beside pgeof, on the same k-NN of the same
 3.3x10^5 real points (BCTS), in one run: time (median of 5) and how far pgeof's features are from ours.
 
-    pip install pgeof && python benchmarks/eigen_features.py
+    pip install pgeof && python experiments/eigen_features.py
 """
 
 from __future__ import annotations
