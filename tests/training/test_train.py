@@ -126,7 +126,7 @@ def test_bad_config(tmp_path):
     with pytest.raises(OptionError, match="no files"):
         load_config(bad)
     bad.write_text("[data]\ntrain=['x']\n[train]\nbogus = 1\n")
-    with pytest.raises(OptionError, match="unknown training option"):
+    with pytest.raises(OptionError, match=r"\[train\] bogus: unknown key"):
         load_config(bad)
     res = runner.invoke(app, ["train", "--config", str(tmp_path / "none.toml")])
     assert res.exit_code == 2

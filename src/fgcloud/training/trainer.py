@@ -99,6 +99,7 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         raw = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise OptionError(f"{path}: cannot read training config ({exc})") from None
+    _check_keys(raw, path)
     data = raw.get("data", {})
     base = path.parent
 
@@ -178,6 +179,87 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     return cfg
 
 
+#: the tables of a training config; [data]'s keys and those of one of its file entries
+TABLES = ("data", "train", "model", "classes")
+DATA_KEYS = ("train", "val", "allow_overlap")
+ENTRY_KEYS = ("path", "source", "weight")
+CLASSES_KEYS = ("names", "codes", "write_codes")
+#: TrainConfig fields that [train] does not set: they come from [data], [model] and [classes]
+_NOT_TRAIN = frozenset({"train", "val", "sources", "weights", "model", "model_overrides", "class_map"})
+#: [train] options that take one of a few words
+CHOICES = {"rotation": ("z", "all"), "file_sampling": ("uniform", "size"), "centres": ("point", "class"),
+           "class_weights": ("sqrt_inv", "none")}
+
+
+def _unknown(where: str, key: str, valid) -> OptionError:
+    """An unknown key, with the nearest valid one when it looks like a typo, and the valid ones."""
+    import difflib
+
+    near = difflib.get_close_matches(key, list(valid), n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return OptionError(f"{where} {key}: unknown key{hint}; valid: {', '.join(valid)}")
+
+
+def _kind(value) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+            dict: "a table"}.get(type(value), type(value).__name__)
+
+
+def _check_keys(raw: dict, path: Path) -> None:
+    """Every table and key of a training config is known and of the right type, before anything is built:
+    a typo (``epochz``, ``[trian]``) or a wrong type (``scale = 3``, ``out_dir = 5``) is one line naming the
+    file and the key, not a silently ignored option or a traceback. [model]'s keys are checked against the
+    model's fields (``_check_model``) and [train]'s numbers against their ranges (``_check_numbers``)."""
+    from dataclasses import MISSING, fields
+
+    from fgcloud.limits import RANGES
+
+    for key, value in raw.items():
+        if key not in TABLES:
+            raise _unknown(f"{path}:", f"[{key}]" if isinstance(value, dict) else key, [f"[{t}]" for t in TABLES])
+        if not isinstance(value, dict):
+            raise OptionError(f"{path}: {key} = {value!r}: a table ([{key}]) is needed, not {_kind(value)}")
+    data = raw.get("data", {})
+    for key in data:
+        if key not in DATA_KEYS:
+            raise _unknown(f"{path}: [data]", key, DATA_KEYS)
+    for key in ("train", "val"):
+        if key in data and not isinstance(data[key], list):
+            raise OptionError(f"{path}: [data] {key} = {data[key]!r}: a list of paths is needed, not {_kind(data[key])}")
+        for entry in data.get(key, []):
+            for k in entry if isinstance(entry, dict) else ():
+                if k not in ENTRY_KEYS:
+                    raise _unknown(f"{path}: [data] {key}: {entry.get('path', entry)!r}:", k, ENTRY_KEYS)
+    for key in raw.get("classes", {}):
+        if key not in CLASSES_KEYS:
+            raise _unknown(f"{path}: [classes]", key, CLASSES_KEYS)
+    if not isinstance(data.get("allow_overlap", False), bool):
+        raise OptionError(f"{path}: [data] allow_overlap = {data['allow_overlap']!r}: true or false is needed")
+    defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory())  # type: ignore[misc]
+                for f in fields(TrainConfig) if f.name not in _NOT_TRAIN}
+    for key, value in raw.get("train", {}).items():
+        if key not in defaults:
+            raise _unknown(f"{path}: [train]", key, sorted(defaults))
+        default, where = defaults[key], f"{path}: [train] {key} = {value!r}:"
+        if isinstance(default, str):
+            if not isinstance(value, str):
+                raise OptionError(f"{where} a string is needed, not {_kind(value)}")
+            if key in CHOICES and value not in CHOICES[key]:
+                raise OptionError(f"{where} unknown; valid: {', '.join(CHOICES[key])}")
+        elif isinstance(default, tuple):
+            if (not isinstance(value, list) or len(value) != len(default)
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+                raise OptionError(f"{where} a list of {len(default)} numbers is needed (default {list(default)})")
+        elif isinstance(default, dict):
+            if not isinstance(value, dict):
+                raise OptionError(f"{where} a table is needed, not {_kind(value)}")
+        elif key in RANGES["train"]:
+            pass  # type and range together, with the range in the message (_check_numbers)
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise OptionError(f"{where} {'an integer' if isinstance(default, int) else 'a number'} is needed, "
+                              f"not {_kind(value)}")
+
+
 def _check_model(cfg: TrainConfig, path: Path, num_classes: int) -> None:
     """[model] builds a model: the name is registered, its fields exist and are in their ranges."""
     from dataclasses import fields
@@ -187,9 +269,15 @@ def _check_model(cfg: TrainConfig, path: Path, num_classes: int) -> None:
     if cfg.model not in MODELS:
         raise OptionError(f"{path}: [model] name = {cfg.model!r}: unknown; valid: {', '.join(sorted(MODELS))}")
     known = {f.name for f in fields(FGNetConfig)} - {"in_features", "num_classes"}
-    for key in cfg.model_overrides:
+    defaults = {f.name: f.default for f in fields(FGNetConfig)}
+    for key, value in cfg.model_overrides.items():
         if key not in known:
             raise OptionError(f"{path}: [model] {key}: no such model field (fields: {', '.join(sorted(known))})")
+        default, shown = defaults[key], list(value) if isinstance(value, tuple) else value
+        if isinstance(default, tuple) and not isinstance(value, tuple):  # lists were made tuples above
+            raise OptionError(f"{path}: [model] {key} = {shown!r}: a list is needed, not {_kind(value)}")
+        if isinstance(default, (bool, str)) and type(value) is not type(default):
+            raise OptionError(f"{path}: [model] {key} = {shown!r}: {_kind(default)} is needed, not {_kind(value)}")
     try:
         replace(MODELS[cfg.model].config, num_classes=num_classes, **cfg.model_overrides)
     except (TypeError, ValueError) as exc:
@@ -241,7 +329,9 @@ def checked_class_map(cfg: TrainConfig, where: str = "") -> ClassMap:
     source labelling at least one of its classes (else that file would train or score nothing, silently)."""
     try:
         class_map = ClassMap.from_dict(cfg.class_map)
-    except (ValueError, KeyError, TypeError) as exc:
+    except KeyError as exc:
+        raise OptionError(f"{where}[classes]: {exc} is missing") from None
+    except (ValueError, TypeError, AttributeError) as exc:
         raise OptionError(f"{where}[classes]: {exc}") from None
     for file in cfg.train + cfg.val:
         try:
