@@ -9,9 +9,10 @@ Python runs a signal handler only on the main thread, between bytecodes: during 
 call it waits for the call to return. So long native work is cut in blocks: numba kernels run a
 block of rows per call, with ``checkpoint()`` between calls (a signal that came during the block
 stops the run there) and worker threads look at ``cancelled()`` before each block; a call that
-cannot be cut (onnxruntime's ``run``, fpsample) runs on a thread of its own while the main thread
-waits, handling signals (``interruptible``), and is told to stop (``RunOptions.terminate``) or
-abandoned.
+cannot be cut but releases the GIL (onnxruntime's ``run``) runs on a thread of its own while the main
+thread waits, handling signals (``interruptible``), and is told to stop (``RunOptions.terminate``) or
+abandoned; one that holds the GIL (fpsample, the cloth simulation filter) runs in a child process that
+a signal kills (``fgcloud.childcall``).
 """
 
 from __future__ import annotations
@@ -111,8 +112,8 @@ def checkpoint() -> None:
 
 
 def interruptible(fn, *args, stop=None, **kwargs):
-    """``fn(*args, **kwargs)`` for a native call that cannot be cut in blocks (onnxruntime's ``run``,
-    fpsample), on a thread of its own while the main thread waits and handles signals.
+    """``fn(*args, **kwargs)`` for a native call that cannot be cut in blocks but releases the GIL
+    (onnxruntime's ``run``), on a thread of its own while the main thread waits and handles signals.
 
     On a stop signal ``stop()`` (if given) is called from the handler, e.g. to set onnxruntime's
     ``RunOptions.terminate``; the call then has ``GRACE_S`` seconds to return before the signal is

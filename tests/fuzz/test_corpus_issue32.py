@@ -343,6 +343,16 @@ def _(tmp_path):  # quadratic, TERM and INT ignored for >= 60 s
     check_stopped(tmp_path, ["filter", identical_las(tmp_path / "stack.las", 2_000_000), "--method", "paper"])
 
 
+@case("08-sigterm-sample-fps-inside-the-fpsample-call")
+def _(tmp_path):  # fpsample holds the GIL: the signal waited for the call (7.4 s on 400,000 points)
+    from tests.sampling.test_fps_signal import stopped_in_fps_call
+
+    rc, lines, out, work = stopped_in_fps_call(tmp_path, signal.SIGTERM)
+    assert rc == 143 and lines == ["fgcloud: interrupted (signal SIGTERM); no output was written"], lines
+    assert list(work.iterdir()) == []
+    nothing_left(tmp_path, out / "o.las")
+
+
 @case("18-sigterm-during-laz-decode")
 def _(tmp_path):  # "corrupt point data after 0 points: SIGTERM" before "interrupted"
     from tests.runner.test_watchdog import check_stopped, identical_las

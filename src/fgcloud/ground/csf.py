@@ -2,7 +2,8 @@
 
 The ``cloth-simulation-filter`` package holds the GIL for the whole simulation (minutes on a large raster, so a
 stop signal would wait for it) and prints its progress to the C stdout (which would corrupt a LAS stream on
-stdout). So it runs in a child process of its own, whose stdout goes nowhere, and a stop signal kills it.
+stdout). So it runs in a child process of its own (``fgcloud.childcall``), whose stdout goes nowhere, and a
+stop signal kills it.
 """
 
 from __future__ import annotations
@@ -13,8 +14,6 @@ import numpy as np
 
 #: lidR's ``csf()`` defaults but the cloth resolution (the raster's cell, given by the caller)
 RIGIDNESS, ITERATIONS, TIME_STEP = 1, 500, 0.65
-#: seconds between two looks at a pending stop signal while the child works
-POLL_S = 0.1
 
 
 def _filter(points: np.ndarray, resolution: float, threshold: float) -> np.ndarray:
@@ -43,51 +42,21 @@ def available() -> bool:
 def csf_ground(points: np.ndarray, resolution: float, threshold: float, workdir=None) -> np.ndarray:
     """The ground points (a bool mask) of ``points`` (n, 3) metres, by CSF with a cloth of ``resolution`` m.
 
-    The child is ``python -I csf.py FOLDER RESOLUTION THRESHOLD`` (this file, without the package): points in
+    The child runs this file without the package (``fgcloud.childcall``, with FOLDER RESOLUTION THRESHOLD): points in
     and ground indices out as .npy files in a folder of ``workdir`` (the run's work folder, under ``--tmp-dir``;
     else a work folder of its own), removed after; its progress lines are dropped. One OpenMP thread: the
     package's parallel loops gave a few points more or fewer from run to run (112,805 / 112,808 / 112,826 ground
     points on a 1 km IGN tile).
     """
-    import contextlib
-    import os
-    import shutil
-    import subprocess
-    import sys
-    import tempfile
-
+    from fgcloud.childcall import call_folder, run_script
     from fgcloud.errors import OptionError
-    from fgcloud.signals import checkpoint
-    from fgcloud.workdir import WorkFolder
 
     if not available():
         raise OptionError("--method csf needs the cloth-simulation-filter package: pip install 'fgcloud[csf]'")
-    @contextlib.contextmanager
-    def folder_in(base):
-        path = Path(tempfile.mkdtemp(prefix="csf-", dir=base))
-        try:
-            yield path
-        finally:
-            shutil.rmtree(path, ignore_errors=True)
-
-    with folder_in(workdir) if workdir is not None else WorkFolder() as folder:
+    with call_folder(workdir, "csf-") as folder:
         np.save(folder / "points.npy", np.ascontiguousarray(points, dtype=np.float64))
-        child = subprocess.Popen([sys.executable, "-I", __file__, str(folder), repr(float(resolution)),
-                                  repr(float(threshold))], stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        try:
-            while child.poll() is None:
-                try:
-                    child.wait(POLL_S)
-                except subprocess.TimeoutExpired:
-                    pass
-                checkpoint()
-        finally:
-            if child.poll() is None:  # interrupted: the simulation stops with us
-                child.kill()
-                child.wait()
-        if child.returncode != 0:
-            raise OptionError(f"the cloth simulation filter failed (exit {child.returncode})")
+        run_script(__file__, folder, repr(float(resolution)), repr(float(threshold)),
+                   what="the cloth simulation filter", env={"OMP_NUM_THREADS": "1"})
         ground = np.load(folder / "ground.npy")
     mask = np.zeros(len(points), dtype=bool)
     mask[ground] = True

@@ -122,10 +122,10 @@ def _voxel_tile(tile: Tile, size: float, mode: str) -> np.ndarray:
     return pts["index"][win[win < len(core)]]
 
 
-def _fps_tile(tile: Tile, counts: dict[int, int]) -> np.ndarray:
+def _fps_tile(tile: Tile, counts: dict[int, int], workdir: str) -> np.ndarray:
     core, _ = tile.load()
     xyz = np.stack([core["x"], core["y"], core["z"]], axis=1)
-    return core["index"][fps_indices(xyz, counts[tile.id])]
+    return core["index"][fps_indices(xyz, counts[tile.id], workdir=workdir)]
 
 
 def share_out(total: int, sizes: list[int]) -> list[int]:
@@ -202,7 +202,8 @@ class SampleStage(Stage):
                 job = functools.partial(_voxel_tile, size=float(cfg.voxel_size), mode=cfg.voxel_mode)
             else:
                 counts = share_out(cfg.target(n), [t.n_core for t in tiled.tiles])
-                job = functools.partial(_fps_tile, counts={t.id: c for t, c in zip(tiled.tiles, counts, strict=True)})
+                job = functools.partial(_fps_tile, counts={t.id: c for t, c in zip(tiled.tiles, counts, strict=True)},
+                                        workdir=str(tiled.workdir))  # a long FPS call: in a child, killable
                 self.rep.tile_independent = len(tiled.tiles) <= 1
             for kept in map_tiles(job, tiled.tiles, self.jobs):
                 scatter(kept, (self.keep, np.ones(len(kept), dtype=np.bool_)))

@@ -10,6 +10,7 @@ an isolated point has weight 1, the largest).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,9 +160,13 @@ def voxel_winners(xyz: np.ndarray, index: np.ndarray, size: float, mode: str = "
     return np.sort(order[first])
 
 
-def fps_indices(xyz: np.ndarray, m: int, start: int = 0) -> np.ndarray:
-    """Farthest point sampling of ``m`` points with fpsample's bucket KD-line algorithm (sorted)."""
-    import fpsample
+def fps_indices(xyz: np.ndarray, m: int, start: int = 0, workdir: str | os.PathLike[str] | None = None) -> np.ndarray:
+    """Farthest point sampling of ``m`` of ``xyz`` (n, 3) with fpsample's bucket KD-line algorithm, from point
+    ``start``: (m,) int64 positions, sorted.
+
+    With ``workdir`` (the run's work folder) a long call runs in a child process that a stop signal kills
+    (``fgcloud.spatial.fps``); without it, in this process (the network's sampling chain: many short calls)."""
+    from fgcloud.spatial.fps import bucket_fps, killable_bucket_fps
 
     n = len(xyz)
     if m >= n:
@@ -174,8 +179,9 @@ def fps_indices(xyz: np.ndarray, m: int, start: int = 0) -> np.ndarray:
         return _fps_of_few_positions(first, inverse, m, start)
     # the bucket tree needs 2**h <= n
     height = max(1, min(5 if n > 10_000 else 3, int(np.log2(n))))
-    idx = fpsample.bucket_fps_kdline_sampling(pts, m, h=height, start_idx=start)
-    return np.sort(np.asarray(idx, dtype=np.int64))
+    if workdir is None:
+        return bucket_fps(pts, m, height, start)
+    return killable_bucket_fps(pts, m, height, start, workdir)
 
 
 def _fps_of_few_positions(first: np.ndarray, inverse: np.ndarray, m: int, start: int) -> np.ndarray:
