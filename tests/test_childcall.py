@@ -95,3 +95,37 @@ def test_fps_in_a_child_is_the_sample_made_here(tmp_path, monkeypatch):
     assert len(made) == 1 and made[0].parent == tmp_path
     assert there.dtype == here.dtype == np.int64 and (there == here).all()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_child_dies_with_its_parent(tmp_path):
+    """A parent killed by SIGKILL (or a joblib worker terminated) handles no signal: the child must not
+    compute on, for minutes, into a folder nobody reads."""
+    import subprocess
+    import sys
+
+    script = _script(tmp_path, SLEEPER)
+    kids: list[int] = []
+    parent = subprocess.Popen([sys.executable, "-c", "import sys; from pathlib import Path; "
+                               "from fgcloud.childcall import run_script; "
+                               f"run_script({str(script)!r}, Path({str(tmp_path)!r}), what='the sleeper')"])
+    try:
+        end = time.monotonic() + 60
+        while not (tmp_path / "started").exists() and time.monotonic() < end:
+            time.sleep(0.01)
+        kids += [int(k) for t in os.listdir(f"/proc/{parent.pid}/task")
+                 for k in Path(f"/proc/{parent.pid}/task/{t}/children").read_text().split()
+                 if str(script).encode() in _cmdline(int(k))]
+        assert len(kids) == 1, "the child never started"
+        parent.kill()
+        parent.wait()
+        end = time.monotonic() + 10
+        while _alive(kids[0]) and time.monotonic() < end:
+            time.sleep(0.01)
+        assert not _alive(kids[0])
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        for kid in kids:
+            if _alive(kid):
+                os.kill(kid, signal.SIGKILL)
