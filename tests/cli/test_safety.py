@@ -98,20 +98,20 @@ def test_ply_face_bomb_is_refused_without_allocating(tmp_path):
     bomb.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
                     "element face 1000000000\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n3 0 0 0\n")
     assert bomb.stat().st_size < 300
-    t = time.perf_counter()
-    res = fgcloud("stats", "--json", bomb, preexec=_cap_memory)
-    assert time.perf_counter() - t < 60
+    res = fgcloud("stats", "--json", bomb, preexec=_cap_memory)  # the cap, not a clock: allocating would fail
     assert res.returncode == 2 and "1,000,000,000 face" in res.stderr
     assert lines(res.stderr)[0].startswith("fgcloud stats: error: ")
 
 
 def test_tiny_tiles_with_a_large_halo_are_refused_before_spilling(tmp_path, tiny_weights):
     src = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
-    t = time.perf_counter()
     res = invoke("segment", "-q", src, "-o", tmp_path / "o.laz", "--weights", tiny_weights, "--tile-points", "10",
                  "--tmp-dir", tmp_path)
+    # refused from the plan's count ("would copy N halo points"), so nothing of that size was written
     assert res.exit_code == 2 and "the limit is 4 times" in res.stderr and len(lines(res.stderr)) == 1
-    assert time.perf_counter() - t < 60
+    import re
+
+    assert re.search(r"would copy [\d,]{11,} halo points", res.stderr), res.stderr  # 10^8 or more
     res = invoke("filter", "-q", shared("io/lone-star.copc.laz"), "-o", tmp_path / "f.laz", "--tile-points", "2000",
                  "--radius", "10", "--tmp-dir", tmp_path)
     assert res.exit_code == 2 and "--tile-points" in res.stderr
@@ -177,24 +177,73 @@ def _wait_for(predicate, timeout=120.0):
     return False
 
 
-@pytest.mark.parametrize("sig,code,delay", [(signal.SIGINT, 130, 0.0), (signal.SIGINT, 130, 1.0),
-                                            (signal.SIGINT, 130, 2.2), (signal.SIGINT, 130, 3.0),
-                                            (signal.SIGTERM, 143, 0.2), (signal.SIGTERM, 143, 2.2)])
-def test_signal_stops_cleanly(tmp_path, big_laz, sig, code, delay):
-    """Sent while decoding (lazrs), tiling, in the numba kernel, or writing LAZ (the run's phases take
-    about 0.7, 0.9, 1.2 and 0.5 s here): one line, no output, no spill."""
+def _names(folder: Path) -> list[str]:
+    return [p.name for p in folder.rglob("*")] if folder.exists() else []
+
+
+def _stop_when(proc: subprocess.Popen, predicate, timeout: float = 120.0) -> bool:
+    """Freeze ``proc`` (SIGSTOP) at the first moment ``predicate()`` holds, checked while it is stopped: a signal
+    sent next lands in exactly that state, whatever the machine's speed. False when the run ended first (then
+    it is reaped here and its ``returncode`` set). The caller sends its signal, then SIGCONT."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        os.kill(proc.pid, signal.SIGSTOP)
+        _, status = os.waitpid(proc.pid, os.WUNTRACED)
+        if not os.WIFSTOPPED(status):  # it exited before the stop
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            return False
+        if predicate():
+            return True
+        os.kill(proc.pid, signal.SIGCONT)
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    pytest.fail(f"the run did not reach the state in {timeout:g} s")
+
+
+def _signal_in(proc: subprocess.Popen, sig: int, predicate, what: str, seen) -> None:
+    """Send ``sig`` while ``predicate()`` holds; FAIL (not skip) when the run never gets there: the test would
+    otherwise pass having tested nothing. ``seen()`` says what the run had made, for that message."""
+    if not _stop_when(proc, predicate):
+        _, err = proc.communicate()
+        pytest.fail(f"the run ended (exit {proc.returncode}) before {what}: nothing was tested; it had made "
+                    f"{seen()}\n{err}")
+    proc.send_signal(sig)
+    os.kill(proc.pid, signal.SIGCONT)
+
+
+#: filter's phases, by what its work folder (``work``) and output folder (``out``) hold: decoding the LAZ into the
+#: record cache; spilling tiles; the detection's numba kernels (their result column exists); writing (part files
+#: in the output folder, before the atomic rename)
+PHASES = {
+    "start": lambda work, out: bool(leftovers(work)),
+    "decoding": lambda work, out: (any(n.startswith("records_") for n in _names(work))
+                                   and not any(n.startswith("tile_") for n in _names(work))),
+    "tiling": lambda work, out: (any(n.startswith("tile_") for n in _names(work))
+                                 and not any(n.startswith("column_") for n in _names(work))),
+    "kernel": lambda work, out: (any(n.startswith("column_") for n in _names(work))
+                                 and not any(n.endswith(".part") for n in _names(out))),
+    "writing": lambda work, out: (any(n.endswith(".part") for n in _names(out))
+                                  and not (out / "o.laz").exists()),
+}
+
+
+@pytest.mark.parametrize("sig,code,phase", [(signal.SIGINT, 130, "start"), (signal.SIGINT, 130, "decoding"),
+                                            (signal.SIGINT, 130, "tiling"), (signal.SIGINT, 130, "kernel"),
+                                            (signal.SIGINT, 130, "writing"), (signal.SIGTERM, 143, "decoding"),
+                                            (signal.SIGTERM, 143, "writing")])
+def test_signal_stops_cleanly(tmp_path, big_laz, sig, code, phase):
+    """Sent while starting, decoding (lazrs), tiling, in the numba kernel, or writing LAZ, each found by what
+    the run has written (``PHASES``), with the run frozen while it is checked: one line, no output, no spill."""
     out = tmp_path / "out"
     out.mkdir()
     work = tmp_path / "work"
     work.mkdir()
     proc = _start(["filter", "-q", big_laz, "-o", out / "o.laz", "--rejected", out / "r.laz", "--tmp-dir", work,
                    "--report", out / "r.json"], work)
-    assert _wait_for(lambda: leftovers(work) or proc.poll() is not None)
-    time.sleep(delay)
-    proc.send_signal(sig)
+    _signal_in(proc, sig, lambda: PHASES[phase](work, out), f"its {phase} phase",
+               lambda: {"work": sorted(_names(work)), "out": sorted(_names(out))})
     _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:
-        pytest.skip("the run finished before the signal arrived")
     assert proc.returncode == code, err
     assert lines(err) == [f"fgcloud: interrupted ({'Ctrl-C' if sig == signal.SIGINT else 'signal SIGTERM'}); "
                           "no output was written"], err
@@ -209,20 +258,28 @@ def test_a_catalog_stops_on_a_signal_after_its_first_file(tmp_path, sig):
     import json
 
     tiles = shared("bench/bcts")
+    total = len(list(tiles.glob("*.laz")))
     out = tmp_path / "out"
     proc = _start(["filter", "-q", tiles, "-o", out], tmp_path)
-    assert _wait_for(lambda: (out.exists() and any(p.suffix == ".laz" for p in out.iterdir())) or proc.poll() is not None)
-    proc.send_signal(sig)
+    _signal_in(proc, sig, lambda: 0 < len(list(out.glob("*.laz"))) < total, "its first file was committed",
+               lambda: sorted(_names(out)))
     _, err = proc.communicate(timeout=120)
     written = sorted(p.name for p in out.glob("*.laz"))
-    if proc.returncode == 0 and len(written) == len(list(tiles.glob("*.laz"))):
-        pytest.skip("the catalog finished before the signal arrived")
     assert proc.returncode == 128 + sig, err
+    assert 0 < len(written) < total, written
     said = f"{len(written)} files were written" if len(written) > 1 else "1 file was written"
     assert len(lines(err)) == 1 and said in err, err
     manifest = json.loads((out / ".fgcloud-manifest.json").read_text())
     assert sorted(Path(k).name for k in manifest["files"]) == written
     assert leftovers(out) == [".fgcloud-manifest.json"]  # no partial output beside the whole files
+
+
+def test_a_signal_that_misses_its_window_fails_the_test(tmp_path):
+    """The check above can fail: a run that ends before the state it waits for is a failure, not a skip."""
+    proc = _start(["filter", "-q", FIXTURES / "warsaw_small.las", "-o", tmp_path / "o.las"], tmp_path)
+    with pytest.raises(pytest.fail.Exception, match="before its never-reached phase: nothing was tested"):
+        _signal_in(proc, signal.SIGINT, lambda: False, "its never-reached phase", lambda: sorted(_names(tmp_path)))
+    assert proc.returncode == 0 and (tmp_path / "o.las").exists()
 
 
 def test_a_ctrl_c_outside_the_command_body_still_gets_its_line(monkeypatch, capsys):
@@ -258,8 +315,8 @@ def test_after_sigkill_the_next_run_reclaims_what_was_left(tmp_path, big_laz):
     work = tmp_path / "work"
     work.mkdir()
     proc = _start(["filter", "-q", big_laz, "-o", out / "o.laz", "--tmp-dir", work], work)
-    assert _wait_for(lambda: any(p.name.startswith(".fgcloud-") for p in out.iterdir()) or proc.poll() is not None)
-    proc.kill()
+    _signal_in(proc, signal.SIGKILL, lambda: PHASES["writing"](work, out), "its writing phase",
+               lambda: {"work": sorted(_names(work)), "out": sorted(_names(out))})
     proc.wait()
     assert leftovers(out) and leftovers(work), "SIGKILL left nothing: the test did not hit the write phase"
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])  # a run that is still going:
@@ -396,10 +453,12 @@ def test_devices_and_fifos_are_never_replaced(tmp_path):
 
 
 def test_stdin_that_is_not_a_point_cloud_is_refused_before_copying(tmp_path):
-    with open("/dev/zero", "rb") as zero:
-        t = time.perf_counter()
-        res = fgcloud("stats", "-", stdin=zero)
-    assert res.returncode == 2 and "not a LAS, LAZ or PLY stream" in res.stderr and time.perf_counter() - t < 30
+    from tests.io.test_stdin_header import feed
+
+    rc, err, _, sent = feed(b"", 400 << 20, tmp_path)  # zeros: counted as they are written, not timed
+    assert rc == 2 and "not a LAS, LAZ or PLY stream" in err, err
+    assert sent < 64 << 20, f"{sent >> 20} MB of zeros were read before the refusal"
+    assert not any(p.name.startswith("fgcloud") for p in tmp_path.iterdir())
 
 
 def _checkpoint(tmp_path, name, mutate):
@@ -469,6 +528,7 @@ def test_signals_at_random_moments_never_crash(tmp_path):
 
     src = shared("als/nl/ahn3_cropped_1.laz")
     rng = random.Random(7)
+    interrupted = 0
     for _ in range(25):
         out, work = tmp_path / "o", tmp_path / "w"
         for d in (out, work):
@@ -485,6 +545,8 @@ def test_signals_at_random_moments_never_crash(tmp_path):
         assert proc.returncode in (0, 130), (proc.returncode, err)
         assert leftovers(out) == [] and leftovers(work) == []
         if proc.returncode == 130:
+            interrupted += 1
             assert lines(err) == ["fgcloud: interrupted (Ctrl-C); no output was written"] and not (out / "f.laz").exists()
         else:
             assert (out / "f.laz").exists()
+    assert interrupted, "every run ended before its Ctrl-C: no signal landed inside a run"
