@@ -58,21 +58,25 @@ def test_pipeline_benchmark_unit_and_total_against_its_parts():
 
 def test_memory_sampling_sees_children_started_by_any_thread():
     # Dask's LocalCluster starts its worker processes from the client's event-loop thread
+    import os
+    import signal
     import subprocess
     import sys
     import time
 
     from fgcloud.bench.memory import children
 
+    # the child lives until it is killed, so a slow start cannot make it come and go between two looks
     code = ("import subprocess, threading\n"
-            "t = threading.Thread(target=lambda: subprocess.run(['sleep', '2'])); t.start(); t.join()")
-    proc = subprocess.Popen([sys.executable, "-c", code])
+            "t = threading.Thread(target=lambda: subprocess.run(['sleep', '600'])); t.start(); t.join()")
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
     try:
-        deadline = time.time() + 1.5
-        while not children(proc.pid) and time.time() < deadline:
+        deadline = time.monotonic() + 120  # a guard against a hang, not a bound on the start-up
+        while not children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         assert len(children(proc.pid)) == 1
     finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the python process and its sleep
         proc.wait()
 
 

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -30,12 +28,22 @@ def terrain(n: int = 3000, seed: int = 0):
     return x, y, z
 
 
-def test_a_window_wider_than_the_raster_is_the_raster_and_quick():
+def test_a_window_wider_than_the_raster_is_the_raster_and_quick(monkeypatch):
+    from scipy import ndimage
+
     x, y, z = terrain()
     wide = dtm_of_points(x, y, z, GroundConfig(cell=1.0, window=200.0))  # 200 cells: past the 61 x 41 raster
-    t = time.perf_counter()
+    steps, opening = [], ndimage.maximum_filter
+
+    def counted(*args, **kw):  # one call per opening step (and a few for the plateaus)
+        steps.append(1)
+        if len(steps) > 1000:
+            raise AssertionError("the opening is not capped at the raster's size")  # uncapped: 1e12 steps
+        return opening(*args, **kw)
+
+    monkeypatch.setattr(ndimage, "maximum_filter", counted)
     huge = dtm_of_points(x, y, z, GroundConfig(cell=1.0, window=1e12))
-    assert time.perf_counter() - t < 20  # uncapped: 1e12 opening steps
+    assert 0 < len(steps) <= 200, len(steps)  # about the raster's longer side (61 cells), not window / cell
     assert np.array_equal(wide.z, huge.z) and wide.objects == huge.objects > 0
 
 
@@ -48,13 +56,18 @@ def test_a_cell_far_below_the_point_spacing_is_refused():
 
 
 @pytest.mark.parametrize("option", [["--window", "1e12"], ["--cell", "1e-5"]])
-def test_the_cli_refuses_them_at_once(tmp_path, option):
+def test_the_cli_refuses_them_at_once(tmp_path, option, monkeypatch):
+    from fgcloud.ground import dtm
+
+    def never(*args, **kw):
+        raise AssertionError("the DTM was computed before the refusal")
+
+    monkeypatch.setattr(dtm, "smrf", never)  # "at once": before any DTM work, however fast the machine
     src = shared("io/sample_nc.las")  # the 14,408-point file of the report
-    t = time.perf_counter()
     res = invoke("ground", "-q", src, "-o", tmp_path / "g.las", *option)
     assert res.exit_code == 2, (res.output, res.exception)
     assert option[0] in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    assert time.perf_counter() - t < 30 and not (tmp_path / "g.las").exists()
+    assert not (tmp_path / "g.las").exists()
 
 
 def test_the_smallest_cell_the_error_offers_runs(tmp_path):

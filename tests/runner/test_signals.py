@@ -124,7 +124,9 @@ LOOP_MODEL = """
 """
 
 
-def test_sigterm_ends_an_onnx_run_that_never_returns():
+@pytest.mark.parametrize("timed", [pytest.param(False, id="stops"), pytest.param(True, id="timed",
+                                                                                  marks=pytest.mark.slow)])
+def test_sigterm_ends_an_onnx_run_that_never_returns(timed):
     """Item 8: a crafted ONNX Loop of 10^15 iterations spun 11 min and only SIGKILL stopped it. The run now
     goes on a thread of its own; the handler sets RunOptions.terminate and the run ends."""
     pytest.importorskip("onnxruntime")
@@ -159,7 +161,8 @@ def test_sigterm_ends_an_onnx_run_that_never_returns():
     assert done.returncode == 0, done.stderr
     line = done.stdout.strip()
     assert line.startswith("interrupted 15 after ") and line.endswith("still running: []"), line
-    assert float(line.split()[3]) < 1.0 + signals.GRACE_S + 5.0, line
+    if timed:  # within the grace period (a wall-clock bound: the slow suite only)
+        assert float(line.split()[3]) < 1.0 + signals.GRACE_S + 5.0, line
 
 
 def test_onnxruntime_leaves_nothing_in_the_temporary_folder(tmp_path):

@@ -4,7 +4,8 @@ filter, 95 s for pykdtree); now they search the distinct points, each standing f
 grid, with results bit-identical to the plain search wherever both run.
 
 The time bounds are generous (the quadratic searches take minutes at these sizes, the fixed ones well under
-a second); they catch a return of the quadratic cost, not a slow machine.
+a second); they catch a return of the quadratic cost, not a slow machine. They are asserted only in the slow
+suite (the ``timed`` cases): the fast suite checks the same results and holds no wall-clock bound.
 """
 
 from __future__ import annotations
@@ -26,6 +27,15 @@ GENEROUS_S = 30.0
 N_STACK = 200_000
 
 
+#: each timed test runs in the fast suite for its results, and in the slow suite with its time bound as well
+TIMED = [pytest.param(False, id="results"), pytest.param(True, id="timed", marks=pytest.mark.slow)]
+
+
+def _bounded(timed: bool, took: float, what: str) -> None:
+    if timed:
+        assert took < GENEROUS_S, f"{what} took {took:.1f} s"
+
+
 def _timed(fn, *args):
     t = time.perf_counter()
     out = fn(*args)
@@ -45,8 +55,9 @@ def _plane(n, seed=0):
     return np.c_[rng.random((n, 2)), np.full(n, 0.5)].astype(np.float32)
 
 
+@pytest.mark.parametrize("timed", TIMED)
 @pytest.mark.parametrize("kind", ["identical", "lattice", "plane"])
-def test_radius_search_on_degenerate_points_is_not_quadratic(kind):
+def test_radius_search_on_degenerate_points_is_not_quadratic(kind, timed):
     _warm()
     if kind == "identical":
         pts = np.full((N_STACK, 3), 0.5, np.float32)
@@ -55,12 +66,12 @@ def test_radius_search_on_degenerate_points_is_not_quadratic(kind):
     else:
         pts = _plane(N_STACK)
     (count, s1, _, _), took = _timed(gridsearch.radius_stats, pts, len(pts), 16, 1.0)
-    assert took < GENEROUS_S, f"radius_stats on {N_STACK} {kind} points took {took:.1f} s"
+    _bounded(timed, took, f"radius_stats on {N_STACK} {kind} points")
     assert (count == 16).all()
     if kind == "identical":
         assert (s1 == 0).all()
     capped, took = _timed(gridsearch.radius_count, pts, 16, 1.0)
-    assert took < GENEROUS_S, f"radius_count on {N_STACK} {kind} points took {took:.1f} s"
+    _bounded(timed, took, f"radius_count on {N_STACK} {kind} points")
     assert (capped == 16).all()
 
 
@@ -97,14 +108,15 @@ def test_distinct_points_and_the_fine_grid_give_the_plain_searchs_bits(monkeypat
             assert any(g and g[0] > 1 for g in grids), "the fine grid was not used"
 
 
-def test_knn_on_identical_points_is_not_quadratic():
+@pytest.mark.parametrize("timed", TIMED)
+def test_knn_on_identical_points_is_not_quadratic(timed):
     _warm()
     pts = np.full((N_STACK, 3), 0.5, np.float32)
     (d, i), took = _timed(knn, pts, pts, 16)
-    assert took < GENEROUS_S, f"knn on {N_STACK} identical points took {took:.1f} s"
+    _bounded(timed, took, f"knn on {N_STACK} identical points")
     assert (d == 0).all() and (i == np.arange(16)).all()  # the lowest indices of the stack
     (d, i), took = _timed(knn_self, pts, 16)
-    assert took < GENEROUS_S, f"knn_self on {N_STACK} identical points took {took:.1f} s"
+    _bounded(timed, took, f"knn_self on {N_STACK} identical points")
     assert (d == 0).all() and (i == np.arange(16)).all()
 
 
@@ -124,10 +136,11 @@ def test_knn_on_distinct_points_keeps_the_trees_distances(monkeypatch):
     assert all(len(set(row)) == 16 for row in i.tolist())
 
 
-def test_fps_on_few_positions_takes_each_position_and_is_not_quadratic():
+@pytest.mark.parametrize("timed", TIMED)
+def test_fps_on_few_positions_takes_each_position_and_is_not_quadratic(timed):
     pts = np.full((N_STACK, 3), 0.5)
     idx, took = _timed(fps_indices, pts, N_STACK // 10, 7)
-    assert took < GENEROUS_S
+    _bounded(timed, took, f"fps on {N_STACK} identical points")
     assert len(idx) == N_STACK // 10 and 7 in idx and (np.diff(idx) > 0).all()
     lattice = np.random.default_rng(4).integers(0, 3, (50_000, 3)) * 0.001
     idx = fps_indices(lattice, 100)
