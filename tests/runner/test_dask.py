@@ -1,5 +1,6 @@
 """--executor dask: the same jobs on a LocalCluster of two worker processes give byte-identical outputs;
-a worker killed mid-run is survived (its task is retried); --resume works the same."""
+a worker killed while it runs a job is survived (the job is run again by another process); --resume works
+the same."""
 
 from __future__ import annotations
 
@@ -44,7 +45,37 @@ def test_dask_outputs_are_byte_identical_to_local(tmp_path, stage, tiny_weights)
     assert report["executor"]["executor"] == "dask" and sum(report["executor"]["workers"].values()) == 6
 
 
+def _kill_while_busy(executor, address: str, pid: int, killed: dict, timeout: float = 300.0) -> None:
+    """Once the worker at ``address`` holds a file job, freeze it (SIGSTOP: it can neither finish nor report
+    the job), check that the scheduler still counts the job as that worker's, then SIGKILL it. ``killed``
+    gets the keys of the jobs it held; a job that ended between the looks lets it try again."""
+    def file_jobs(keys) -> list[str]:
+        return [str(k) for k in keys if str(k).startswith("file-")]
+
+    def executing(dask_worker):
+        return [str(ts.key) for ts in dask_worker.state.executing]
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            running = file_jobs(executor.client.run(executing, workers=[address]).get(address, ()))
+        except Exception:  # the cluster is closing: the run is over
+            return
+        if running:
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.3)  # a completion already sent reaches the scheduler
+            held = file_jobs(executor.client.processing(workers=[address]).get(address, ()))
+            if set(running) & set(held):
+                killed["keys"], killed["pid"] = held, pid
+                os.kill(pid, signal.SIGKILL)
+                return
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(0.02)
+
+
 def test_a_killed_worker_is_survived(tmp_path):
+    """A worker killed while it runs a file job: the job is run again on another worker (its output comes
+    from another process) and the outputs are the local executor's, byte for byte."""
     from fgcloud.io import open_clouds
     from fgcloud.runner.catalog import options_key, run_catalog
     from fgcloud.runner.executor import DaskExecutor
@@ -65,21 +96,21 @@ def test_a_killed_worker_is_survived(tmp_path):
         run_catalog(clouds, str(tmp_path / "ref"), stage_args, PipelineOptions(), key=options_key(stage_args))
         executor = DaskExecutor("local:2", retries=2)
         try:
-            pids = list(executor.client.run(os.getpid).values())
-            killed = []
-
-            def kill_one():  # once the cluster is busy, kill one worker process
-                time.sleep(2.0)
-                os.kill(pids[0], signal.SIGKILL)
-                killed.append(pids[0])
-
-            threading.Thread(target=kill_one, daemon=True).start()
+            address, pid = sorted(executor.client.run(os.getpid).items())[0]
+            killed: dict = {}
+            threading.Thread(target=_kill_while_busy, args=(executor, address, pid, killed), daemon=True).start()
             report = run_catalog(clouds, str(tmp_path / "dask"), stage_args, PipelineOptions(),
                                  key=options_key(stage_args), executor=executor)
         finally:
             executor.close()
-    assert killed and len(report.files) == 12
+    assert killed.get("keys"), "no worker was killed while it held a file job: nothing was tested"
+    assert len(report.files) == 12
     assert outputs(tmp_path / "dask") == outputs(tmp_path / "ref")
+    # every job the killed worker held was run again, by another process: its output is not the dead one's
+    made_by = {Path(out).name: int(where.rsplit(":", 1)[1]) for where, outs in executor.ran.items() for out in outs}
+    assert sorted(made_by) == sorted(outputs(tmp_path / "dask")), made_by
+    retried = [Path(files[int(key.split("-")[1])]).name for key in killed["keys"]]  # key: file-INDEX-NS
+    assert all(made_by[name] != killed["pid"] for name in retried), (retried, made_by, killed)
 
 
 def test_resume_on_dask_and_dask_missing(tmp_path, monkeypatch):
