@@ -15,6 +15,12 @@ from fgcloud.models.weights import load_model
 from tests.conftest import SAMPLE, shared
 
 
+def card(test):
+    """A check of a figure the model card states (weights/README.md): several models on several real files,
+    so slow; ``pytest -m card`` runs them, the fast suite (``-m "not slow"``) does not."""
+    return pytest.mark.slow(pytest.mark.card(test))
+
+
 def test_shipped_weights_load_and_describe_themselves():
     from fgcloud.models.pretrained import resolve_weights
 
@@ -29,6 +35,7 @@ def test_shipped_weights_load_and_describe_themselves():
     assert state["inputs"]["feature_set"] == state["config"]["feature_set"] == "v3"  # the height above the DTM
 
 
+@card
 def test_the_default_transfers_better_than_the_first_ign_model():
     """fgnet-v0-ign-dtm (the default in session 11) and fgnet-v0-ign come from the same five IGN files; the
     height above the DTM instead of the 10 m cell minimum holds the IGN tile and does better elsewhere (card:
@@ -59,6 +66,7 @@ def test_sample_segmented_with_default_weights(tmp_path):
         assert np.isin(pred[sel], list(group)).mean() > 0.7, code
 
 
+@card
 def test_validation_tile_scores():
     """A held-out IGN tile (it borders training tiles; see weights/README.md): the default (fgnet-v0-multi since
     session 12) 0.880, the IGN specialist 0.920."""
@@ -102,6 +110,7 @@ def test_multi_country_weights_load_and_describe_themselves():
     assert state["history"][-1]["epoch"] == state["train_config"]["epochs"] - 1  # the run's last epoch
 
 
+@card
 def test_multi_country_weights_transfer_where_the_ign_weights_do_not(tmp_path):
     """Two validation files from other countries (never trained on): the Danish 1 km tile (1 pt/m2) and
     the Australian house scanned as a single-return sensor would (every return 1 of 1). Measured with
