@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import fgcloud.tiling.records as records_module
+import fgcloud.tiling.spill as spill_module
 import fgcloud.tiling.tiled as tiled_module
 from fgcloud.cli.main import app
 from fgcloud.io import open_cloud
@@ -154,7 +156,7 @@ def test_tile_load_memory_is_the_result(tmp_path, monkeypatch):
     held 99 bytes a point: the raw records, the result and float64 temporaries)."""
     import tracemalloc
 
-    monkeypatch.setattr(tiled_module, "LOAD_CHUNK", 4096)
+    monkeypatch.setattr(spill_module, "LOAD_CHUNK", 4096)
     cloud = open_cloud(shared(IGN_GRID) / "test_data_77050_627755_LA93_IGN69.laz")
     tiled = TiledCloud.build([cloud], tmp_path, tile_points=10**6, halo=0.0)
     tile = tiled.tiles[0]
@@ -229,7 +231,7 @@ def test_a_rewrite_that_keeps_every_stat_field_is_caught_by_the_content_hash(tmp
     data = (FIXTURES / "warsaw_small.las").read_bytes()
     src.write_bytes(data)
     frozen = os.stat(src)
-    monkeypatch.setattr(tiled_module, "os", types.SimpleNamespace(fstat=lambda fd: frozen))  # every stat the same
+    monkeypatch.setattr(records_module, "os", types.SimpleNamespace(fstat=lambda fd: frozen))  # every stat the same
     store = RecordStore(open_cloud(src), None)
     assert sum(len(r) for _, r in store.chunks(1000)) == store.cloud.point_count
     _same_size_and_mtime(src, data, 1000, in_place=True)  # a point record inside the first 64 KiB

@@ -13,61 +13,29 @@ plain function of a ``Tile``, so joblib workers (or another engine) can run it. 
 core and halo points keep their global input order, so results never depend on the chunk size.
 Points carry their global index (inputs concatenated in the order given), which maps results
 back to the original order.
+
+The parts it is made of: ``block`` (what a tile job sees of a point), ``spill`` (a tile's points on disk,
+``Tile``), ``records`` (an input's raw records by range, and the stamp that refuses a file rewritten
+between passes), ``plan`` (the tile rectangles). Their names are importable from here too.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
-import laspy
 import numpy as np
 
-from fgcloud.errors import InputError, OptionError
+from fgcloud.errors import OptionError
 from fgcloud.io.reader import PointCloud
+from fgcloud.tiling.block import BLOCK_DTYPE, _attributes, _f3, _metres, metric_factors, to_block  # noqa: F401
 from fgcloud.tiling.plan import Grid, TileRect, split_tiles
+from fgcloud.tiling.records import STAMP_BYTES, RecordStore, _stamp  # noqa: F401
+from fgcloud.tiling.spill import LOAD_CHUNK, SPILL_DTYPE, SpillCodec, Tile, _append_grouped  # noqa: F401
 
 DEFAULT_TILE_POINTS = 500_000
 DEFAULT_CHUNK_POINTS = 500_000
-
-#: What a tile job sees of each point: metric coordinates relative to the cloud origin, the
-#: attributes the stages use, and the point's global index.
-BLOCK_DTYPE = np.dtype(
-    [
-        ("x", "<f8"),
-        ("y", "<f8"),
-        ("z", "<f8"),
-        ("intensity", "<u2"),
-        ("return_number", "u1"),
-        ("number_of_returns", "u1"),
-        ("classification", "u1"),
-        ("red", "<u2"),
-        ("green", "<u2"),
-        ("blue", "<u2"),
-        ("index", "<i8"),
-    ]
-)
-
-#: How a tile's points are stored on disk (the spill): the raw integer coordinates of the input records
-#: instead of float64 metres (31 instead of 43 bytes a point); ``SpillCodec`` turns them back into
-#: BLOCK_DTYPE with the same arithmetic as ``to_block``, so a tile job sees the same bits.
-SPILL_DTYPE = np.dtype(
-    [
-        ("X", "<i4"),
-        ("Y", "<i4"),
-        ("Z", "<i4"),
-        *[(name, BLOCK_DTYPE[name].str) for name in BLOCK_DTYPE.names[3:]],
-    ]
-)
-
-#: records a tile load reads and decodes at a time
-LOAD_CHUNK = 1 << 16
-#: bytes of an input hashed into its stamp (``_stamp``), read before and after every pass that reads it again:
-#: the header, the VLRs and the first points or LAZ chunk, cheap next to a pass
-STAMP_BYTES = 64 << 10
 
 #: Work-folder bytes a run may need per point after pass 1 (spill with a generous halo, result columns,
 #: an output): the record cache of a compressed input is made only if it fits beside them.
@@ -91,232 +59,12 @@ MAX_TILES = 1_000_000
 Progress = Callable[[str, int], None]
 
 
-@dataclass(frozen=True)
-class SpillCodec:
-    """What turns SPILL_DTYPE records back into BLOCK_DTYPE: per input, its first global index, scales,
-    offsets and metric factors, and the cloud origin. Small and picklable (it travels with every Tile)."""
-
-    starts: tuple[int, ...]
-    scales: tuple[tuple[float, float, float], ...]
-    offsets: tuple[tuple[float, float, float], ...]
-    factors: tuple[tuple[float, float], ...]
-    origin: tuple[float, float, float]
-
-    def encode(self, points: laspy.ScaleAwarePointRecord, first_index: int) -> np.ndarray:
-        """The records as SPILL_DTYPE (raw coordinates, the attributes and global indices of ``to_block``)."""
-        out = np.empty(len(points), dtype=SPILL_DTYPE)
-        out["X"], out["Y"], out["Z"] = points.X, points.Y, points.Z
-        _attributes(points, out, first_index)
-        return out
-
-    def xy(self, raw: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The metric x and y of SPILL_DTYPE records of input ``k`` (what ``decode`` gives them)."""
-        return tuple(_metres(raw[axis], self.scales[k][d], self.offsets[k][d], self.factors[k][0], self.origin[d])
-                     for d, axis in enumerate("XY"))
-
-    def decode(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """SPILL_DTYPE records (in global index order) as BLOCK_DTYPE, bit for bit what ``to_block`` gives;
-        into ``out`` (a BLOCK_DTYPE array of the same length) when given."""
-        if out is None:
-            out = np.empty(len(raw), dtype=BLOCK_DTYPE)
-        for name in BLOCK_DTYPE.names[3:]:
-            out[name] = raw[name]
-        # points keep their global order in a spill file, so each input's points are one slice
-        bounds = np.searchsorted(raw["index"], np.asarray(self.starts[1:], dtype=np.int64))
-        edges = [0, *bounds.tolist(), len(raw)]
-        for k in range(len(self.starts)):
-            a, b = edges[k], edges[k + 1]
-            if b > a:
-                for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
-                    _metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d], self.factors[k][min(d, 1)],
-                            self.origin[d], out=out[name][a:b])
-        return out
-
-
-@dataclass(frozen=True)
-class Tile:
-    """One tile: its core rectangle (metres, relative to the cloud origin) and its spill files.
-
-    Core and halo points are SPILL_DTYPE records (``codec`` decodes them); ``context_path`` holds the
-    neighbouring files' points of the halo, already BLOCK_DTYPE (catalogs only)."""
-
-    id: int
-    bounds: tuple[float, float, float, float]
-    core_path: str
-    halo_path: str
-    n_core: int
-    n_halo: int
-    codec: SpillCodec | None = None
-    context_path: str = ""
-    n_context: int = 0
-
-    def load(self) -> tuple[np.ndarray, np.ndarray]:
-        """The tile's core and halo points, each a BLOCK_DTYPE array in global input order.
-
-        Read and decoded LOAD_CHUNK records at a time into the result, so a load holds little more than
-        the result (43 bytes a point)."""
-        core = np.empty(self.n_core, dtype=BLOCK_DTYPE)
-        self._read_spill(self.core_path, core)
-        halo = np.empty(self.n_halo + self.n_context, dtype=BLOCK_DTYPE)
-        self._read_spill(self.halo_path, halo[: self.n_halo])
-        if self.n_context:  # context indices come after every point of the cloud: appended last
-            with open(self.context_path, "rb") as f:
-                got = f.readinto(halo[self.n_halo :].view(np.uint8))
-            if got != self.n_context * BLOCK_DTYPE.itemsize:
-                raise OSError(f"{self.context_path}: spill file holds {got // BLOCK_DTYPE.itemsize} of its "
-                              f"{self.n_context} points (removed or truncated while the run went on)")
-        return core, halo
-
-    def _read_spill(self, path: str, out: np.ndarray) -> None:
-        if not len(out):
-            return
-        assert self.codec is not None
-        with open(path, "rb") as f:
-            for a in range(0, len(out), LOAD_CHUNK):
-                b = min(a + LOAD_CHUNK, len(out))
-                raw = np.fromfile(f, dtype=SPILL_DTYPE, count=b - a)
-                if len(raw) != b - a:
-                    raise OSError(f"{path}: spill file holds {a + len(raw)} of its {len(out)} points (removed or "
-                                  "truncated while the run went on)")
-                self.codec.decode(raw, out[a:b])
-
-    def remove(self) -> None:
-        """Delete the tile's spill files (done with it: a long run gives its disk back tile by tile)."""
-        for path in (self.core_path, self.halo_path, self.context_path):
-            if path:
-                Path(path).unlink(missing_ok=True)
-
-
-def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin: float,
-            out: np.ndarray | None = None) -> np.ndarray:
-    """Raw integer coordinates as metres relative to the cloud origin: laspy's ``raw * scale + offset``
-    (``ScaledArrayView``), then the unit factor and the origin, in this order (the spill relies on it).
-    In place in ``out`` (float64) when given: the same operations, so the same bits."""
-    out = np.multiply(raw, np.float64(scale), out=out)
-    out += np.float64(offset)
-    out *= np.float64(factor)
-    out -= np.float64(origin)
-    return out
-
-
-class RecordStore:
-    """The raw point records of one input, readable by range: in place for LAS, cached otherwise.
-
-    ``cache_path`` None on a compressed input means no cache: every pass decodes the file again (chosen
-    when the work folder's disk cannot hold the cache beside the spill, see ``TiledCloud._decode``)."""
-
-    def __init__(self, cloud: PointCloud, cache_path: Path | None) -> None:
-        self.cloud = cloud
-        self.cache_path = cache_path
-        self.dtype = cloud.header.point_format.dtype()
-        self._stamp = _stamp(cloud)
-
-    @property
-    def decodes(self) -> bool:
-        """True if every pass decodes the input again (a compressed input without a record cache)."""
-        return self.cache_path is None and not self.cloud.direct_records
-
-    @property
-    def rereads(self) -> bool:
-        """True if every pass reads the input file again (LAS in place, or decoded again)."""
-        return self.cache_path is None and not self.cloud.in_memory
-
-    def _check_unchanged(self) -> None:
-        if _stamp(self.cloud) != self._stamp:
-            raise InputError(f"{self.cloud.name}: changed while being read (replaced or rewritten: its inode, size, "
-                             "times or first bytes are not what they were when the run began)")
-
-    def read(self, start: int, count: int) -> laspy.ScaleAwarePointRecord:
-        if self.decodes:
-            raise ValueError("a store that decodes its input is read in order, with chunks()")
-        if self.cache_path is None:
-            array = self.cloud.read_records(start, count)
-        else:
-            with open(self.cache_path, "rb") as f:
-                f.seek(start * self.dtype.itemsize)
-                array = np.fromfile(f, dtype=self.dtype, count=count)
-        if len(array) != count:  # a LAS file read in place was truncated while the run went on
-            raise InputError(f"{self.cloud.name}: changed while being read: {len(array)} of the {count} points from "
-                             f"point {start} are there")
-        return self.cloud.record(array)
-
-    def chunks(self, chunk: int) -> Iterator[tuple[int, laspy.ScaleAwarePointRecord]]:
-        """Yield ``(start, records)`` over the whole input, ``chunk`` records at a time.
-
-        A pass that reads the input file again checks, before and after, that the file is the one the
-        run began with (``_stamp``): a file replaced or rewritten between passes is refused, not mixed."""
-        if self.rereads:
-            self._check_unchanged()
-        if self.decodes:
-            start = 0
-            try:
-                for records in self.cloud.chunks(chunk):
-                    yield start, records
-                    start += len(records)
-            except InputError:  # a file rewritten during the pass reads as corrupt: say what happened
-                if self.rereads:
-                    self._check_unchanged()
-                raise
-        else:
-            for start in range(0, self.cloud.point_count, chunk):
-                yield start, self.read(start, min(chunk, self.cloud.point_count - start))
-        if self.rereads:
-            self._check_unchanged()
-
-
 def _gb(size: float) -> str:
     """A size in the unit that shows it (GB, MB, KB, bytes): a shortfall never reads as 0.00 GB."""
     for unit, scale in (("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
         if size >= scale:
             return f"{size / scale:.1f} {unit}"
     return f"{int(size)} bytes"
-
-
-def _stamp(cloud: PointCloud) -> tuple | None:
-    """What tells the input file from another or from itself rewritten, cheaply: its device and inode (a
-    file renamed over it), size, modification and status-change times in ns (``os.utime`` can set the first
-    back, not the second), and a hash of its first STAMP_BYTES (the header, the VLRs and the first points:
-    what a filesystem with coarse timestamps could miss). None if it cannot be read."""
-    try:
-        with open(cloud.path, "rb") as f:
-            st = os.fstat(f.fileno())
-            head = f.read(STAMP_BYTES)
-    except OSError:
-        return None
-    digest = hashlib.blake2b(head, digest_size=16).digest()
-    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns, digest
-
-
-def metric_factors(cloud: PointCloud) -> tuple[float, float]:
-    """(xy, z) metres per coordinate unit; refuses angular coordinates (a file without points has
-    nothing to measure: its output is an empty file, whatever its CRS)."""
-    if cloud.point_count == 0:
-        return 1.0, 1.0
-    crs = cloud.crs
-    if crs.geographic or crs.metres_per_unit is None:
-        raise OptionError(
-            f"{cloud.name}: coordinates are in degrees ({crs.name}); radii and tiles need a projected CRS in "
-            "metres or feet: reproject the file first (e.g. pdal translate with filters.reprojection)"
-        )
-    return crs.metres_per_unit, crs.z_metres_per_unit or crs.metres_per_unit
-
-
-def to_block(points: laspy.ScaleAwarePointRecord, factors: tuple[float, float], origin: np.ndarray,
-             first_index: int) -> np.ndarray:
-    """Convert laspy records to BLOCK_DTYPE (metres relative to ``origin``). Shape (n,)."""
-    out = np.empty(len(points), dtype=BLOCK_DTYPE)
-    scales, offsets = points.scales, points.offsets
-    for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
-        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[min(d, 1)], origin[d])
-    _attributes(points, out, first_index)
-    return out
-
-
-def _attributes(points: laspy.ScaleAwarePointRecord, out: np.ndarray, first_index: int) -> None:
-    names = set(points.point_format.dimension_names)
-    for name in ("intensity", "return_number", "number_of_returns", "classification", "red", "green", "blue"):
-        out[name] = np.asarray(points[name]) if name in names else 0
-    out["index"] = np.arange(first_index, first_index + len(points), dtype=np.int64)
 
 
 class TiledCloud:
@@ -691,10 +439,6 @@ def histogram_density(hist: np.ndarray, cell: float) -> float:
         f *= 2
 
 
-def _f3(factors: tuple[float, float]) -> np.ndarray:
-    return np.array([factors[0], factors[0], factors[1]])
-
-
 def _pair_slices(counts: np.ndarray) -> Iterator[tuple[int, int]]:
     """Consecutive slices [a, b) of a chunk's points holding at most HALO_PAIRS (point, candidate tile) pairs
     each (at least one point). ``counts`` : (n,) candidate tiles per point."""
@@ -705,25 +449,6 @@ def _pair_slices(counts: np.ndarray) -> Iterator[tuple[int, int]]:
         b = max(int(np.searchsorted(ends, done + HALO_PAIRS, side="right")), a + 1)
         yield a, b
         a = b
-
-
-def _append_grouped(block: np.ndarray, tile: np.ndarray, paths: list[Path], counts: np.ndarray) -> None:
-    """Append each point of ``block`` to the file of its tile, keeping their order."""
-    if len(block) == 0:
-        return
-    order = np.argsort(tile, kind="stable")
-    tile_sorted = tile[order]
-    grouped = block[order]  # one gather; each tile's points are then one contiguous slice
-    starts = np.flatnonzero(np.r_[True, tile_sorted[1:] != tile_sorted[:-1]])
-    ends = np.r_[starts[1:], len(order)]
-    for s, e in zip(starts, ends, strict=True):
-        t = int(tile_sorted[s])
-        try:
-            with open(paths[t], "ab") as f:
-                f.write(memoryview(grouped[s:e]))
-        except OSError as exc:  # disk full, file size limit: name the file
-            raise OSError(exc.errno, exc.strerror, str(paths[t])) from None
-        counts[t] += e - s
 
 
 def workdir_for(base: str | os.PathLike[str] | None) -> Path:
