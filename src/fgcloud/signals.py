@@ -173,6 +173,13 @@ def committed() -> None:
         _raise(signum)
 
 
+def committed_elsewhere(n: int) -> None:
+    """``n`` outputs of this run committed but not counted by ``committed`` (Dask workers' whose results did
+    not come back before the run stopped), added to ``files_committed``."""
+    global files_committed
+    files_committed += n
+
+
 @contextlib.contextmanager
 def more_work():
     """A block in which each commit is followed by more work (a catalog's files): signals stop it

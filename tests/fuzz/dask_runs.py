@@ -85,9 +85,10 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-def run_dask(src: Path, work: Path, action=None, timeout: float = 300.0, args=()) -> DaskRun:
+def run_dask(src: Path, work: Path, action=None, timeout: float = 300.0, args=(), ready=None) -> DaskRun:
     """``fgcloud filter SRC -o OUT --executor dask --scheduler local:2`` with TMPDIR = ``work/tmp``;
-    ``action(proc)`` is called once, when the first file is reported done."""
+    ``action(proc)`` is called once, when the first file is reported done (or, with ``ready``, as soon as
+    ``ready(OUT)`` is true)."""
     tmp, out = work / "tmp", work / "out"
     tmp.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, TMPDIR=str(tmp), OMP_NUM_THREADS="1", PYTHONWARNINGS="default",
@@ -109,9 +110,11 @@ def run_dask(src: Path, work: Path, action=None, timeout: float = 300.0, args=()
     signalled = False
     try:
         deadline = time.monotonic() + timeout
-        while proc.poll() is None and not first.wait(0.05):
+        while proc.poll() is None and not (first.wait(0.05) if ready is None else ready(out)):
             if time.monotonic() > deadline:
                 raise TimeoutError("no file done")
+            if ready is not None:
+                time.sleep(0.002)
         if action is not None and proc.poll() is None:
             action(proc)
             signalled = True
@@ -128,6 +131,11 @@ def run_dask(src: Path, work: Path, action=None, timeout: float = 300.0, args=()
         reader.join(10)
     # the workers are gone with the client (nothing of the run outlives it)
     return DaskRun(proc.returncode, "".join(lines), tmp, out, signalled)
+
+
+def first_output(out: Path) -> bool:
+    """A worker has renamed its first output into place (the client may not have heard of it yet)."""
+    return out.is_dir() and any(p.suffix == ".laz" for p in out.iterdir())
 
 
 def to_group(signum: int):

@@ -514,6 +514,28 @@ def test_23_dask_run_interrupted(dask_catalog, tmp_path, how, expect):
     assert run.signalled and run.rc == expect, f"rc {run.rc} (signalled: {run.signalled})\n{run.stderr}" + run.worker_logs()
     interrupted = [ln for ln in run.lines if "interrupted" in ln]
     assert len(interrupted) == 1 and interrupted == [run.lines[-1]], run.stderr
+    _says_what_it_wrote(run)
+    _clean(run)
+
+
+def _says_what_it_wrote(run: dask_runs.DaskRun) -> None:
+    """The interrupted line's count is the number of outputs in the folder, and the manifest has each."""
+    written = sorted(p.name for p in run.out.glob("*.laz"))
+    said = re.search(r"; (\d+) files? (?:was|were) written before it", run.lines[-1])
+    assert (int(said.group(1)) if said else 0) == len(written), f"{run.lines[-1]!r}, but in the folder: {written}"
+    assert said or run.lines[-1].endswith("; no output was written"), run.lines[-1]
+    if written:
+        manifest = json.loads((run.out / ".fgcloud-manifest.json").read_text())
+        assert sorted(manifest["files"]) == written
+
+
+def test_23_dask_run_interrupted_just_after_a_worker_commits(dask_catalog, tmp_path):
+    """Ctrl-C as soon as a worker has renamed its first output into place, before its result reaches the
+    client: the line said "no output was written" with the file in the folder."""
+    run = dask_runs.run_dask(dask_catalog, tmp_path, dask_runs.to_group(signal.SIGINT), ready=dask_runs.first_output)
+    assert run.signalled and run.rc == 130, f"rc {run.rc} (signalled: {run.signalled})\n{run.stderr}"
+    assert list(run.out.glob("*.laz")), "no output in the folder: the signal came before the first commit"
+    _says_what_it_wrote(run)
     _clean(run)
 
 

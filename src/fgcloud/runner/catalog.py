@@ -134,6 +134,16 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def _identity(path: str) -> tuple | None:
+    """What tells a file committed now from the one that was there (an output is renamed into place: a new
+    inode), or None when there is none."""
+    try:
+        st = os.stat(path, follow_symlinks=False)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
 def _input_facts(cloud: PointCloud) -> dict:
     st = os.stat(cloud.path)
     return {"input": os.path.abspath(cloud.name), "input_size": st.st_size, "input_mtime_ns": st.st_mtime_ns}
@@ -341,11 +351,14 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                 progress: Progress | None = None, executor=None, crop=None) -> CatalogReport:
     """Each of ``clouds`` through the stages of ``stage_args`` (fresh per file), into ``folder``, with its
     neighbours as context (see the module docstring). ``executor`` runs the strip and file jobs (default:
-    in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster)."""
+    in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster). A run stopped by an
+    error or a signal closes ``executor`` (its workers stop), then records the outputs its workers committed
+    and counts them in ``fgcloud.signals.files_committed``."""
+    from fgcloud import signals
     from fgcloud.io import provenance
     from fgcloud.io.writer import check_target
     from fgcloud.runner.executor import LocalExecutor
-    from fgcloud.signals import committed, more_work
+    from fgcloud.signals import committed, committed_elsewhere, more_work
     from fgcloud.workdir import WorkFolder
 
     executor = executor or LocalExecutor()
@@ -391,6 +404,9 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                                 neighbours, options.tile_points, True, options.tmp_dir,
                                 options.chunk_points, crop, provenance.command_line()))
         by_index = {i: c for i, c in enumerate(clouds)}
+        before = {i: _identity(targets[i]) for i in todo}  # what is at each target before any work
+        recorded: set[int] = set()
+        counted = signals.files_committed
         try:
             with more_work():  # a file's commit defers a stop signal; it stops the catalog once recorded
                 for result in executor.files(file_job, jobs, progress):
@@ -399,9 +415,21 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
                         report.empty.append(result["input"])
                         continue
                     manifest.record(cloud, result["output"], result.pop("size"), result.pop("sha256"))
+                    recorded.add(result["index"])
                     cloud.warnings.extend(w for w in result.pop("warnings") if w not in cloud.warnings)
                     report.files.append(result)
                     committed()
+        except BaseException:
+            # workers elsewhere (Dask) may have committed outputs whose results never came back, and a signal
+            # may have come between a record and its count: once the workers are stopped, every output this
+            # run committed is recorded and counted, so that what the run says it wrote is what it wrote
+            executor.close()
+            written = [i for i in todo if _identity(targets[i]) not in (None, before[i])]
+            for i in written:
+                if i not in recorded:
+                    manifest.record(clouds[i], targets[i], os.path.getsize(targets[i]), _sha256(targets[i]))
+            committed_elsewhere(len(written) - (signals.files_committed - counted))
+            raise
         finally:  # every committed output is in the manifest, also when the run stops on an error or signal
             if manifest.files or had_manifest:
                 manifest.flush()

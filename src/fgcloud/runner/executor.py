@@ -56,6 +56,9 @@ class LocalExecutor:
     def describe(self) -> dict:
         return {"executor": "local"}
 
+    def close(self) -> None:
+        """Nothing runs elsewhere: every job ended with its call."""
+
 
 class DaskExecutor:
     """Jobs as tasks on a ``dask.distributed`` cluster (see the module docstring)."""
@@ -152,7 +155,8 @@ class DaskExecutor:
 
     def close(self) -> None:
         """Close the client, the scheduler, then the local workers and the work folder; each step runs even
-        when one before it fails or a stop signal interrupts it."""
+        when one before it fails or a stop signal interrupts it. Once it returns, the local workers have
+        stopped (they commit nothing more); a second call does nothing more."""
         try:
             if self.client is not None:
                 self.client.close()
