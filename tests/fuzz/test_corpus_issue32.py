@@ -361,6 +361,11 @@ def _(tmp_path):  # "corrupt point data after 0 points: SIGTERM" before "interru
     las.points.array["X"] += np.arange(len(las.points)) % 997  # points that compress less well: a longer decode
     las.write(tmp_path / "stack.laz")
     check_stopped(tmp_path, ["filter", tmp_path / "stack.laz"], delay=0.2)
+    # the command's signal lands between lazrs calls (it cannot be timed into one: see the module below); the
+    # bug needs the handler to run inside lazrs's read, where this check puts it every time
+    from tests.io.test_decode_interrupted import test_a_signal_inside_lazrs_decode_is_the_interruption
+
+    test_a_signal_inside_lazrs_decode_is_the_interruption()
 
 
 # -- 10, 15, 16, 21: options and pipeline files -----------------------------------------------------------------
