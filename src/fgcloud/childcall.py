@@ -52,7 +52,8 @@ def call_folder(workdir: str | os.PathLike[str] | None, prefix: str) -> Iterator
 
 def run_script(script: str | os.PathLike[str], folder: Path, *args: str, what: str,
                env: dict[str, str] | None = None) -> None:
-    """Run ``python -I script folder *args`` to its end, its stdout dropped and its stderr in ``folder``.
+    """Run ``script`` as ``python -I script folder *args`` (through this file) to its end, its stdout dropped
+    and its stderr in ``folder``.
 
     A stop signal kills the child at once (within ``POLL_S``) and comes out of this call. A child that fails
     is an ``FgcloudError`` naming ``what``, its exit code and the last line it printed. ``env`` is added to
@@ -76,7 +77,7 @@ def run_script(script: str | os.PathLike[str], folder: Path, *args: str, what: s
         if child.poll() is None:  # interrupted: the call stops with us
             child.kill()
             child.wait()
-    checkpoint()  # a group's signal that killed the child before the parent's handler ran
+    checkpoint()  # a signal deferred by a native section around this call (a group's Ctrl-C kills the child too)
     if child.returncode != 0:
         lines = (folder / STDERR).read_text(errors="replace").strip().splitlines()
         raise FgcloudError(f"{what} failed (exit {child.returncode})" + (f": {lines[-1].strip()}" if lines else ""))
