@@ -303,3 +303,14 @@ def test_n_benchmark_reports_every_stage_of_the_command(tiny_weights):
     assert cmd["total_s"] >= stages["load_model"] + stages["filter"]
     assert doc["seconds"]["total"] == cmd["total_s"]
     assert np.isfinite(doc["seconds_per_1e5"]["total"])
+
+
+def test_l_a_shortened_warning_keeps_what_to_do():
+    """The reviewer's case: the line kept the figure and lost the remedy ("labels may be poor: try ...")."""
+    from fgcloud.cli.lines import short_line
+
+    text = ("/data/a/1km_6171_727_decimated.las: outside the model's training data: density 0.017 pt/m2 (trained on "
+            "0.1-39); labels may be poor: fine-tune on a few labelled tiles (fgcloud train --init)")
+    short = short_line("fgcloud segment: warning: ", text, report=None)
+    assert len(short) <= WARNING_WIDTH and "density 0.017 pt/m2" in short, short
+    assert short.endswith("fine-tune on a few labelled tiles") and " … " in short, short

@@ -52,11 +52,19 @@ def _without_last_aside(text: str) -> str:
     return (text[:a].rstrip() + text[b:]).strip()
 
 
+def _without_asides(text: str) -> str:
+    while (shorter := _without_last_aside(text)) != text:
+        text = shorter
+    return text
+
+
 def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: str | None = None) -> str:
-    """``prefix + text + tail`` on one line of at most LINE_WIDTH characters. A longer text loses, in turn:
-    its file's folders, its asides (`` (...)``: a remedy, the training ranges; the last first), its last
-    clauses (``; ...``), the end of its first; what was left out is marked `` …`` and the line says where
-    the whole text is (``report``, else ``whole``), when there is room for it."""
+    """``prefix + text + tail`` on one line of at most LINE_WIDTH characters. A longer text loses its file's
+    folders; then, when the first clause and the last (what is wrong and what to do) fit, the clauses between
+    them (and if need be the asides `` (...)`` of those two, the lead-in of the last); else, in turn, an aside
+    that ends it, its last clauses (``; ...``), its other asides (the last first), the end of its first (at a
+    comma). What was left out is marked `` …`` and the line says where the whole text is (``report``, else
+    ``whole``), when there is room for it."""
     text = " ".join(text.split())  # one line, whatever the message held
 
     def fits(body: str, extra: str = "") -> bool:
@@ -70,12 +78,28 @@ def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: st
         if fits(text):
             return prefix + text + tail
     hint = f" (whole in {Path(report).name})" if report is not None else f" (whole: {whole or '--report FILE'})"
-    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
+    clauses = text.split("; ")
+    if len(clauses) >= 2 and clauses[0].find(": ") < len(clauses[0]):
+        # what is wrong and what to do: the first clause and the last (the remedy), less their asides if need be
+        first, last = clauses[0], clauses[-1]
+        remedy = last.split(": ", 1)[-1]  # "labels may be poor: try --weights X" -> "try --weights X"
+        ends = (last, _without_asides(last), remedy, _without_asides(remedy))
+        for a, b in [(a, b) for a in (first, _without_asides(first)) for b in ends]:
+            body = f"{a} … {b}"
+            if fits(body):
+                return prefix + body + tail + (hint if fits(body, hint) else "")
+    # a remedy at the very end goes first, then the last clauses, then the asides inside what is left (the
+    # training ranges beside a figure say more than a remedy: "density 0.017 pt/m2 (trained on 0.1-39)")
+    while not fits(text, " …") and text.endswith(")") and (shorter := _without_last_aside(text)) != text:
         text = shorter
     while not fits(text, " …") and text.rfind("; ") > text.find(": "):  # never into the file's name
         text = text[: text.rfind("; ")]
-    if not fits(text, " …"):  # one clause too long: cut at a word, leaving room to say where the rest is
+    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
+        text = shorter
+    if not fits(text, " …"):  # one clause too long: cut at a comma (else a word), leaving room for the hint
         budget = LINE_WIDTH - len(prefix + tail + hint) - 2
-        text = text[: text.rfind(" ", 0, budget) if " " in text[:budget] else budget].rstrip(" ;,:(")
+        comma = text.rfind(", ", 0, budget)
+        cut = comma if comma > budget // 2 else (text.rfind(" ", 0, budget) if " " in text[:budget] else budget)
+        text = text[:cut].rstrip(" ;,:(")
     text += " …"
     return prefix + text + tail + (hint if fits(text, hint) else "")
