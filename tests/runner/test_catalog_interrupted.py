@@ -80,3 +80,27 @@ def test_a_file_that_was_there_before_is_not_counted(tmp_path, fresh_signals):
     assert signals.files_committed == 1
     assert sorted(json.loads((out / MANIFEST).read_text())["files"]) == [tiles[0].name]
     assert old.read_bytes() == b"an earlier run's output"
+
+
+class StopsAtOnce(LocalExecutor):
+    def files(self, file_job, jobs, progress=None):
+        raise KeyboardInterrupt
+        yield
+
+
+def test_a_run_stopped_before_any_output_leaves_no_folder_it_made(tmp_path, fresh_signals):
+    """The reviewer's case: an interrupted catalog left an empty output folder (and its parents) behind."""
+    tiles = sorted(shared(GRID).glob("*.laz"))[:2]
+    stage_args = [("sample", SAMPLE)]
+    target = tmp_path / "made" / "out"
+    with open_clouds([str(p) for p in tiles]) as clouds:
+        with pytest.raises(KeyboardInterrupt):
+            run_catalog(clouds, str(target), stage_args, PipelineOptions(), key=options_key(stage_args),
+                        executor=StopsAtOnce())
+    assert not (tmp_path / "made").exists()
+    (tmp_path / "mine").mkdir()  # a folder the user made stays, empty or not
+    with open_clouds([str(p) for p in tiles]) as clouds:
+        with pytest.raises(KeyboardInterrupt):
+            run_catalog(clouds, str(tmp_path / "mine"), stage_args, PipelineOptions(), key=options_key(stage_args),
+                        executor=StopsAtOnce())
+    assert (tmp_path / "mine").is_dir() and not any((tmp_path / "mine").iterdir())

@@ -354,16 +354,31 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
     in this process, in order; ``fgcloud.runner.executor.DaskExecutor`` on a cluster). A run stopped by an
     error or a signal closes ``executor`` (its workers stop), then records the outputs its workers committed
     and counts them in ``fgcloud.signals.files_committed``."""
-    from fgcloud import signals
-    from fgcloud.io import provenance
-    from fgcloud.io.writer import check_target
     from fgcloud.runner.executor import LocalExecutor
-    from fgcloud.signals import committed, committed_elsewhere, more_work
-    from fgcloud.workdir import WorkFolder
 
     executor = executor or LocalExecutor()
     out_dir = Path(folder)
+    created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
     out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run_catalog(clouds, folder, out_dir, stage_args, options, key=key, resume=resume,
+                            progress=progress, executor=executor, crop=crop)
+    except BaseException:  # a run stopped before it wrote anything leaves no folder it made behind
+        for p in created:  # the output folder first, then the parents it made
+            try:
+                p.rmdir()  # only when empty
+            except OSError:
+                break
+        raise
+
+
+def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, progress, executor, crop):
+    from fgcloud import signals
+    from fgcloud.io import provenance
+    from fgcloud.io.writer import check_target
+    from fgcloud.signals import committed, committed_elsewhere, more_work
+    from fgcloud.workdir import WorkFolder
+
     targets = check_names(clouds, folder)
     entries = index(clouds)
     # the folder's records of other files are kept whatever this run does (a one-file run into a catalog's
