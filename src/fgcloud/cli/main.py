@@ -42,6 +42,8 @@ from fgcloud.errors import FgcloudError, ImplausibleLabels, InputError, OptionEr
 from fgcloud.evaluation.protocols import ProtocolName
 from fgcloud.models.pretrained import DEFAULT as DEFAULT_MODEL
 from fgcloud.models.pretrained import PRETRAINED
+from fgcloud.runner.execute import BatchOptions, Feedback, expand_inputs, names_folder  # noqa: F401 (names_folder: re-exported)
+from fgcloud.runner.execute import execute as run_execute
 from fgcloud.runner.report import strict_json
 from fgcloud.signals import Interrupted, install_signal_handlers, stop_signal
 
@@ -169,120 +171,14 @@ def cli_errors(fn):
     return wrapper
 
 
-def expand_inputs(inputs: list[str]) -> list[str]:
-    """Files as given, folders as their LAS/LAZ/PLY files, quoted globs as their matches (sorted)."""
-    import glob
-
-    out: list[str] = []
-    for item in inputs:
-        if item == "-":
-            out.append(item)
-        elif Path(item).is_dir():
-            found = sorted(str(p) for p in Path(item).iterdir() if p.is_file() and p.suffix.lower() in (".las", ".laz", ".ply"))
-            if not found:
-                deeper = any(p.is_file() and p.suffix.lower() in (".las", ".laz", ".ply")
-                             for sub in Path(item).iterdir() if sub.is_dir() for p in sub.iterdir())
-                hint = (f" (its subfolders have some: subfolders are not searched; give '{Path(item) / '**' / '*.la[sz]'}'"
-                        " in quotes for all of them)") if deeper else ""
-                raise InputError(f"{item}: a folder with no .las, .laz or .ply file{hint}")
-            out += found
-        elif any(ch in item for ch in "*?[") and not Path(item).exists():
-            found = sorted(glob.glob(item, recursive=True))
-            if not found:
-                raise InputError(f"{item}: no file matches")
-            out += found
-        else:
-            out.append(item)
-    return out
-
-
 def execute(command: str, stage_args: list[tuple[str, dict]], inputs: list[str], output: str, *, catalog, resume: bool,
             force: bool, tmp_dir: str | None, report: Path | None, tile_points: int, quiet: bool, single,
             executor: str = "local", scheduler: str = "local:2", retries: int = 2, crop=None):
-    """Run a command over its inputs: one cloud (``single(clouds, progress, merge)``), several files as a
-    catalog (one output each, neighbours as context, resumable; in this process or on Dask), or merged.
-    ``crop`` (``--bounds``/``--polygon``) crops every input first; a catalog leaves out the files whose
-    header box is outside it and crops the others in its file jobs.
-    Returns the single run's report, or None after a catalog run (whose summary is printed here)."""
-    from fgcloud.io import open_clouds
-    from fgcloud.runner.catalog import options_key, run_catalog
-    from fgcloud.runner.pipeline import PipelineOptions
-
-    if not output.strip():  # -o "$OUT" with OUT unset named the current folder: a catalog run into it
-        raise OptionError(f"-o {output!r}: an empty output path; give a file, a folder, or - for stdout")
-    paths = expand_inputs(inputs)
-    # a trailing slash says "a folder", as -o does for several inputs: one input then goes into it by its name
-    mode = _v(catalog) or ("per-file" if len(paths) > 1 or names_folder(output) else None)
-    if resume and mode != "per-file":
-        raise OptionError("--resume applies to a catalog run (several inputs, --catalog per-file)")
-    if _v(executor) == "dask" and mode != "per-file":
-        raise OptionError("--executor dask runs a catalog (several inputs, --catalog per-file) file by file")
-    if mode == "merge" and names_folder(output):
-        raise OptionError(f"-o {output}: a folder, and --catalog merge writes one file: give -o FILE (.las, .laz, "
-                          ".copc.laz or .ply)")
-    if mode == "per-file" and output == "-":
-        raise OptionError("-o -: a catalog writes one file per input into a folder; give -o FOLDER")
-    with open_clouds(paths, tmp_dir, crop=crop if mode != "per-file" else None, skip_outside=mode == "merge") as clouds:
-        outside = []
-        if crop is not None and mode == "per-file":
-            from fgcloud.io.crop import meets
-
-            outside = [c for c in clouds if not meets(c, crop)]
-            clouds = [c for c in clouds if meets(c, crop)]
-            if not clouds:
-                raise InputError(f"no input's header box meets {crop.describe()} ({len(outside)} files)")
-            if outside and not quiet:
-                say(f"fgcloud {command}: {len(outside)} of {len(outside) + len(clouds)} files lie outside "
-                    f"{crop.describe()} (header boxes): left out")
-        if crop is not None and mode == "merge" and any(c.point_count for c in clouds):
-            clouds = [c for c in clouds if c.point_count]  # a file with no point inside adds nothing to a merge
-        total = sum(c.point_count for c in clouds)
-        if crop is not None and mode != "per-file" and total == 0:
-            raise InputError(clouds[0].warnings.pop() if len(clouds) == 1 else
-                             f"no point of the {len(clouds)} inputs lies inside {crop.describe()}")
-        with stage_progress(total, quiet) as progress:
-            if mode != "per-file":
-                rep = single(clouds, progress, mode == "merge")
-            else:
-                if report is not None:
-                    from fgcloud.io.writer import Target, check_outputs
-
-                    check_outputs([Target(str(report), "--report", "report")], clouds, force, beside=[output])
-                runner = None
-                if _v(executor) == "dask":
-                    from fgcloud.runner.executor import DaskExecutor
-
-                    runner = DaskExecutor(scheduler, retries, log=None if quiet else say)
-                try:
-                    options = PipelineOptions(tile_points=tile_points, force=force, tmp_dir=tmp_dir)
-                    rep = run_catalog(clouds, output, stage_args, options, key=options_key(stage_args, crop),
-                                      resume=resume, progress=progress, executor=runner, crop=crop)
-                finally:
-                    if runner is not None:
-                        runner.close()
-                if report is not None:
-                    from fgcloud.io.writer import OutputSet
-                    from fgcloud.runner.report import strict_json
-
-                    with OutputSet(force) as outputs:
-                        outputs.add_text(report, strict_json(rep.to_dict()))
-        warn(clouds, command, report)
-    if mode == "per-file":
-        if not quiet:
-            if rep.empty:
-                n = len(rep.empty)
-                say(f"fgcloud {command}: {n} file{'s have' if n > 1 else ' has'} no point inside {crop.describe()}: "
-                    "no output")
-            done = len(rep.files)
-            say(f"fgcloud {command}: {done} file{'' if done == 1 else 's'} done, {len(rep.skipped)} already done "
-                f"(--resume), into {output}; {rep.timings['total']:.1f} s")
-        return None
-    return rep
-
-
-def names_folder(output: str) -> bool:
-    """``-o newdir/`` (a folder, whether or not it exists yet) or ``-o folder`` that exists."""
-    return output != "-" and (output.endswith(("/", os.sep)) or Path(output).is_dir())
+    """``fgcloud.runner.execute.execute`` over a command's options, talking on the terminal."""
+    options = BatchOptions(inputs=list(inputs), output=output, catalog=_v(catalog), resume=resume, force=force,
+                           tmp_dir=tmp_dir, report=report, tile_points=tile_points, quiet=quiet,
+                           executor=_v(executor), scheduler=scheduler, retries=retries, crop=crop)
+    return run_execute(command, stage_args, options, single, Feedback(say=say, progress=stage_progress, warn=warn))
 
 
 def _v(value):
