@@ -233,3 +233,26 @@ def test_catalog_per_file_matches_merged(injected_catalog, tmp_path):
     and dtm read per-cloud rasters whose exactness has bounds: docs/filter.md)."""
     for methods in ("ivf", "elm", "dtm"):
         assert catalog_differences(injected_catalog, tmp_path, methods) == 0, methods
+
+
+def test_low_noise_depth_is_at_least_half_a_coarse_cell(monkeypatch):
+    """On a sparse survey (the 0.33 pt/m2 IGN tile: 3 m DTM cells) a bilinear DTM misses the terrain by up to
+    half a cell: real ground points 1-1.5 m under it were low noise. With the half-cell floor the injected
+    noise is found at precision and recall >= 0.95; with the plain 1 m depth precision falls under it."""
+    from tests.conftest import shared
+
+    las = laspy.read(shared("als/ign/test_semis_2021_0382_6565_LA93_IGN69_cropped.laz"))
+    xyz = np.stack([las.x, las.y, las.z], axis=1)
+    inj = inject_noise(xyz - np.floor(xyz.min(axis=0)), seed=0)
+
+    def precision_recall():
+        noise = det.is_noise(detect_array(inj.xyz, NoiseConfig(methods=("dtm",))))
+        tp = (noise & inj.truth).sum()
+        return tp / noise.sum(), tp / inj.truth.sum()
+
+    p, r = precision_recall()
+    assert p >= 0.95 and r >= 0.95, (p, r)
+    assert det.low_depth(1.0, 1.0) == 1.0 and det.low_depth(1.0, 3.0) == 1.5
+    monkeypatch.setattr(det, "low_depth", lambda dtm_low, cell: dtm_low)
+    p, r = precision_recall()
+    assert p < 0.95 and r >= 0.95, (p, r)

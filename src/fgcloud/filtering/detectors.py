@@ -28,7 +28,7 @@ What each finds (docs/filter.md has the measurements):
          and 8 cells) by ``dtm_low`` are pits; pits are grouped into connected components and a
          component up to ``pit_area`` m2 is dropped from the surface before SMRF (a low cluster of tens
          of points pulls a plain DTM down with it, and then hides under it). Then a point more than
-         ``dtm_low + 1.25 * slope`` below the DTM is low noise (7); and a point of a small connected
+         ``max(dtm_low, cell / 2) + 1.25 * slope`` below the DTM is low noise (7); and a point of a small connected
          component (voxels of ``cluster_voxel`` metres, 26-connected; at most ``cluster_points``
          points and ``cluster_size`` metres across) whose lowest point is more than ``dtm_high``
          above the DTM is high noise (18): birds, clouds, multipath returns, with the gap under them
@@ -222,8 +222,16 @@ class NoiseRasters:
             out[z < self.elm_ref[i, j] - self.cfg.elm_threshold] |= ELM
         if self.dtm is not None:
             ground, slope = self.dtm.at(x, y)
-            out[z < ground - (self.cfg.dtm_low + self.ground_cfg.scalar * slope)] |= DTM_LOW
+            out[z < ground - (low_depth(self.cfg.dtm_low, self.dtm_grid.cell) + self.ground_cfg.scalar * slope)] |= DTM_LOW
         return out
+
+
+def low_depth(dtm_low: float, cell: float) -> float:
+    """How far under the DTM a point is low noise, before the slope term: ``dtm_low``, and at least half a cell.
+    A bilinear DTM on coarse cells (a sparse survey's 3 m) misses the terrain between its nodes by up to about
+    half a cell in rough ground: on the 0.33 pt/m2 IGN tile real ground points lay 1-1.5 m under it and were
+    flagged (injected-noise precision 0.925 -> 0.951, recall 1.000 -> 0.998; 1 m cells unchanged)."""
+    return max(dtm_low, cell / 2)
 
 
 def dtm_cell(lo: np.ndarray, hi: np.ndarray, density: float) -> float:
