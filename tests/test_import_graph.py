@@ -110,7 +110,7 @@ def test_the_checker_finds_a_cycle():
 def test_the_graph_sees_imports_inside_functions():
     tree = ast.parse("def f():\n    from fgcloud.tiling.engine import map_tiles\n")
     assert "fgcloud.tiling.engine" in imported(tree, "fgcloud.io.crop", False)
-    assert "runner.catalog" in graph()["cli"]  # cli/main.py imports the catalog inside a command
+    assert "runner.pipeline" in graph()["cli"]  # cli/run.py imports the pipeline inside its command
 
 
 def test_no_import_cycle_between_packages():

@@ -1,5 +1,5 @@
 """``python -m fgcloud`` runs the command line."""
 
-from fgcloud.cli.main import main
+from fgcloud.cli.app import main
 
 main()

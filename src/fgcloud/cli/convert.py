@@ -1,6 +1,6 @@
 """``fgcloud convert IN... -o OUT --from DATASET``: a thin command over ``fgcloud.convert.convert``.
 
-``convert_cmd`` is registered in ``cli/main.py``, under ``cli_errors`` like every command.
+``convert_cmd`` is registered in ``cli/app.py``, under ``cli_errors`` like every command.
 """
 
 from __future__ import annotations

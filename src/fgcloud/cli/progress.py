@@ -9,6 +9,8 @@ from collections.abc import Iterator
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from fgcloud.cli.lines import short_line
+
 err = Console(stderr=True, highlight=False)
 
 
@@ -87,3 +89,11 @@ def _lines(total: int, every: float):
             f"{minutes(now - start)}, ETA {minutes(eta) if eta != float('inf') else '?'}")
 
     return progress
+
+
+def warn(clouds, command: str, report=None, whole: str | None = None) -> None:
+    """Print each input's warnings on stderr, one line each: ``fgcloud CMD: warning: FILE: ...``, at most
+    LINE_WIDTH characters; the whole text is in ``report`` (the run's --report) or where ``whole`` says."""
+    for cloud in clouds:
+        for line in cloud.warnings:
+            say(short_line(f"fgcloud {command}: warning: ", line, report, whole=whole))

@@ -1,5 +1,5 @@
 """``fgcloud raster``: a GeoTIFF (DTM, DSM, CHM, density, class) of one file or a mosaic of many, a thin
-command over ``fgcloud.raster.run_raster``. Registered on the app by ``cli/main.py`` importing this module."""
+command over ``fgcloud.raster.run_raster``."""
 
 from __future__ import annotations
 
@@ -7,12 +7,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from fgcloud.cli.main import Force, Inputs, Quiet, ReportOpt, TmpDir, app, cli_errors, expand_inputs, warn
-from fgcloud.cli.progress import say, stage_progress
+from fgcloud.cli.errors import cli_errors
+from fgcloud.cli.options import Force, Inputs, Quiet, ReportOpt, TmpDir
+from fgcloud.cli.progress import say, stage_progress, warn
 from fgcloud.raster import Kind
+from fgcloud.runner.execute import expand_inputs
 
 
-@app.command("raster")
 @cli_errors
 def raster_cmd(
     inputs: Inputs,

@@ -1,7 +1,6 @@
 """``fgcloud translate``: convert, select and reproject, a thin command over ``fgcloud.translate``.
 
-Registered on the app by ``cli/main.py`` importing this module; catalogs, resume, Dask and crops go
-through ``execute`` as for every other command.
+Catalogs, resume, Dask and crops go through ``fgcloud.runner.execute`` as for every other batch command.
 """
 
 from __future__ import annotations
@@ -10,26 +9,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from fgcloud.cli.main import (
-    BoundsOpt,
-    CatalogOpt,
-    ExecutorChoice,
-    ExecutorOpt,
-    Force,
-    Inputs,
-    Output,
-    PolygonOpt,
-    Quiet,
-    ReportOpt,
-    ResumeOpt,
-    RetriesOpt,
-    SchedulerOpt,
-    TmpDir,
-    app,
-    cli_errors,
-    execute,
-    parse_crop,
-)
+from fgcloud.cli.errors import cli_errors
+from fgcloud.cli.options import Batch, batch_command
 from fgcloud.cli.progress import say
 
 Crs = Annotated[Optional[str], typer.Option(
@@ -40,11 +21,10 @@ InCrs = Annotated[Optional[str], typer.Option(
     "output's CRS (coordinates unchanged).")]
 
 
-@app.command("translate")
 @cli_errors
+@batch_command(tile_points=False)
 def translate_cmd(
-    inputs: Inputs,
-    output: Output,
+    batch: Batch,
     crs: Crs = None,
     in_crs: InCrs = None,
     allow_geographic: Annotated[bool, typer.Option("--allow-geographic", help="Allow a geographic (degrees) or "
@@ -58,17 +38,6 @@ def translate_cmd(
     range_: Annotated[Optional[str], typer.Option("--range", metavar="EXPR", help="PDAL filters.range "
                                                   "expression: 'Z[0:100]', 'Intensity(0:]', 'Classification!"
                                                   "[7:7]'; commas AND dimensions.")] = None,
-    catalog: CatalogOpt = None,
-    resume: ResumeOpt = False,
-    executor: ExecutorOpt = ExecutorChoice.local,
-    scheduler: SchedulerOpt = "local:2",
-    retries: RetriesOpt = 2,
-    report: ReportOpt = None,
-    force: Force = False,
-    tmp_dir: TmpDir = None,
-    bounds: BoundsOpt = None,
-    polygon: PolygonOpt = None,
-    quiet: Quiet = False,
 ) -> None:
     """Convert LAS / LAZ / COPC / PLY (by the output's suffix), select points, reproject; every attribute kept.
 
@@ -83,16 +52,13 @@ def translate_cmd(
     from fgcloud.limits import check as check_ranges
     from fgcloud.translate import run_translate, translate_config
 
-    params = dict(locals())
+    params = batch.stage_params(locals())
     check_ranges("translate", params)
     cfg = translate_config(params)
-    rep = execute("translate", [("translate", params)], inputs, output, catalog=catalog, resume=resume, force=force,
-                  tmp_dir=tmp_dir, report=report, tile_points=500_000, quiet=quiet, executor=executor,
-                  scheduler=scheduler, retries=retries, crop=parse_crop(bounds, polygon),
-                  single=lambda clouds, progress, merge: run_translate(
-                      clouds, output, cfg, progress=progress, report_path=report, force=force, tmp_dir=tmp_dir,
-                      merge=merge))
-    if rep is None or quiet:
+    rep = batch.execute("translate", [("translate", params)], lambda clouds, progress, merge: run_translate(
+        clouds, batch.output, cfg, progress=progress, report_path=batch.report, force=batch.force,
+        tmp_dir=batch.tmp_dir, merge=merge))
+    if rep is None or batch.quiet:
         return
     moved = ""
     if rep.crs:

@@ -1,0 +1,42 @@
+"""``fgcloud train``: FG-Net trained on labelled files, a thin command over ``fgcloud.training.trainer.train``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from fgcloud.choices import Device
+from fgcloud.cli.errors import cli_errors
+from fgcloud.cli.options import Force
+from fgcloud.cli.progress import say
+from fgcloud.errors import OptionError
+
+
+@cli_errors
+def train_cmd(
+    config: Annotated[Path, typer.Option("--config", "-c", help="TOML training config (data, split, classes, model, epochs).")],
+    init: Annotated[Optional[str], typer.Option("--init", help="Start from these weights (fine-tuning).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from out_dir/last.pt.")] = False,
+    label_fraction: Annotated[Optional[float], typer.Option("--label-fraction", help="Train on this random fraction of the labels.")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", help="Override the config's epochs.")] = None,
+    out_dir: Annotated[Optional[str], typer.Option("--out", help="Override the config's out_dir.")] = None,
+    device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
+    force: Force = False,
+) -> None:
+    """Train FG-Net on labelled files; checkpoints (weights + config + class map) in out_dir.
+
+    \b
+    fgcloud train --config configs/multi-country.toml            # the default weights' recipe (then -ft.toml)
+    fgcloud train --config configs/multi-country.toml --resume   # continue from out_dir/last.pt, exactly
+    fgcloud train --config my.toml --init fgnet-v0-ign --epochs 10 --out runs/finetune
+    """
+    from fgcloud.inference.predict import resolve_device
+    from fgcloud.training.trainer import load_config
+    from fgcloud.training.trainer import train as run_train
+
+    if not config.exists():
+        raise OptionError(f"--config {config}: no such file")
+    cfg = load_config(config, {"label_fraction": label_fraction, "epochs": epochs, "out_dir": out_dir})
+    run_train(cfg, init=init, resume=resume, force=force, device=resolve_device(device.value), log=say)
