@@ -35,6 +35,8 @@ _deferred: int | None = None
 _more_work = 0
 #: outputs committed inside ``more_work`` (what an interrupted catalog did write)
 files_committed = 0
+#: set by ``outputs_may_grow``: files_committed is a lower bound (tasks elsewhere may still commit)
+outputs_unknown = False
 #: callables that tell native work on another thread to stop (``interruptible``'s ``stop``), run by the handler
 _stoppers: list = []
 #: seconds ``interruptible`` gives a call, after a stop signal, to return before it is abandoned
@@ -171,6 +173,13 @@ def committed() -> None:
         signum, _deferred = _deferred, None
         received = signum
         _raise(signum)
+
+
+def outputs_may_grow() -> None:
+    """A stopped run's tasks may still be running where this process cannot stop them (a remote Dask
+    cluster): outputs may appear after the count, which is then a lower bound."""
+    global outputs_unknown
+    outputs_unknown = True
 
 
 def committed_elsewhere(n: int) -> None:

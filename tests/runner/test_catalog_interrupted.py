@@ -104,3 +104,21 @@ def test_a_run_stopped_before_any_output_leaves_no_folder_it_made(tmp_path, fres
             run_catalog(clouds, str(tmp_path / "mine"), stage_args, PipelineOptions(), key=options_key(stage_args),
                         executor=StopsAtOnce())
     assert (tmp_path / "mine").is_dir() and not any((tmp_path / "mine").iterdir())
+
+
+def test_a_remote_cluster_makes_the_count_a_lower_bound(tmp_path, fresh_signals, monkeypatch, capsys):
+    """Closing the client of a remote scheduler does not stop its running tasks: the line must not say that
+    nothing (or only N files) was written, but that more may come."""
+    from fgcloud.cli import app
+
+    monkeypatch.setattr(signals, "outputs_unknown", False)
+    executor = CommitsThenStops()
+    executor.remote = True
+    _catalog(tmp_path, executor)
+    assert signals.outputs_unknown and signals.files_committed == 1
+    monkeypatch.setattr(app, "_done", lambda: None)
+    with pytest.raises(SystemExit) as stop:
+        app._interrupted(2, "Ctrl-C")
+    assert stop.value.code == 130
+    line = capsys.readouterr().err.strip()
+    assert "1 file was written before it" in line and "may write more" in line and "\n" not in line

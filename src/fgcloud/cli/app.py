@@ -162,10 +162,13 @@ def _interrupted(signum: int, name: str) -> None:
     from fgcloud import signals
 
     done = signals.files_committed
-    say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before it, "
-                                              "each whole and in the output "
-                                              "folder's manifest (--resume goes on from there)" if done else
-                                              "no output was written"))
+    if signals.outputs_unknown:  # a remote cluster's running tasks were not stopped
+        say(f"fgcloud: interrupted ({name}); {done} file{'s were' if done != 1 else ' was'} written before it, "
+            "and tasks still running on the cluster may write more (--resume checks them)")
+    else:
+        say(f"fgcloud: interrupted ({name}); " + (f"{done} file{'s were' if done > 1 else ' was'} written before "
+                                                  "it, each whole and in the output folder's manifest (--resume "
+                                                  "goes on from there)" if done else "no output was written"))
     _done()
     sys.exit(128 + signum)
 

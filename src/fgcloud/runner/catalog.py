@@ -444,6 +444,8 @@ def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, p
                 if i not in recorded:
                     manifest.record(clouds[i], targets[i], os.path.getsize(targets[i]), _sha256(targets[i]))
             committed_elsewhere(len(written) - (signals.files_committed - counted))
+            if getattr(executor, "remote", False):  # its running tasks go on: more outputs may land
+                signals.outputs_may_grow()
             raise
         finally:  # every committed output is in the manifest, also when the run stops on an error or signal
             if manifest.files or had_manifest:

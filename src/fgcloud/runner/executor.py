@@ -72,6 +72,8 @@ class DaskExecutor:
             raise OptionError(f"--retries must be >= 0 (got {retries})")
         self.retries, self.log = retries, log
         self.scheduler = scheduler
+        #: a cluster this process did not start: closing the client does not stop the tasks already running
+        self.remote = not scheduler.startswith("local")
         self._cluster = None
         self._workers = None
         self._scratch = None
