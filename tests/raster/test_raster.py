@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
 from fgcloud.io import open_cloud
-from fgcloud.raster.run import RasterConfig, raster_band
+from fgcloud.raster.rasterize import RasterConfig, raster_band
 from tests.conftest import shared
 
 runner = CliRunner()

@@ -10,7 +10,7 @@ from fgcloud.errors import OptionError
 from fgcloud.io import open_cloud
 from fgcloud.models.chain import build_chain
 from fgcloud.sampling import SampleConfig, run_sample, top_m_threshold
-from fgcloud.sampling.run import share_out
+from fgcloud.sampling.stage import share_out
 from fgcloud.spatial.sampling import fps_indices, hash_uniform, local_density, voxel_winners
 from tests.conftest import FIXTURES, shared
 

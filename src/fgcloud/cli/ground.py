@@ -1,4 +1,4 @@
-"""``fgcloud ground``: ground points and height above ground, a thin command over ``fgcloud.ground.run.run_ground``;
+"""``fgcloud ground``: ground points and height above ground, a thin command over ``fgcloud.ground.stage.run_ground``;
 ``--dtm`` also writes the DTM as ``fgcloud raster --kind dtm`` would."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def ground_dtm_raster(inputs, path: str, resolution: float, cfg, force: bool, tm
     from fgcloud.io.reader import STDIO
     from fgcloud.limits import check as check_ranges
     from fgcloud.raster.geotiff import require_rasterio
-    from fgcloud.raster.run import RasterConfig, check_raster_target, describe, run_raster
+    from fgcloud.raster.rasterize import RasterConfig, check_raster_target, describe, run_raster
 
     check_ranges("ground", {"dtm_resolution": resolution})
     names = expand_inputs(inputs)
@@ -78,7 +78,7 @@ def ground_cmd(
     fgcloud ground forest.laz -o ground.laz --method csf     # the cloth simulation filter
     fgcloud ground city.laz -o ground.laz --dtm dtm.tif      # and the DTM as a GeoTIFF
     """
-    from fgcloud.ground.run import run_ground
+    from fgcloud.ground.stage import run_ground
     from fgcloud.runner.stages import ground_config
 
     params = batch.stage_params({k: v for k, v in locals().items() if k not in ("dtm", "dtm_resolution")})

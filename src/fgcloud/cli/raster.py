@@ -42,7 +42,7 @@ def raster_cmd(
     from fgcloud.ground import GroundConfig
     from fgcloud.io import open_clouds
     from fgcloud.limits import check as check_ranges
-    from fgcloud.raster.run import RasterConfig, describe, run_raster
+    from fgcloud.raster.rasterize import RasterConfig, describe, run_raster
 
     check_ranges("raster", {"resolution": resolution, "cell": cell, "slope": slope, "window": window})
     cfg = RasterConfig(kind=kind.value, resolution=resolution,

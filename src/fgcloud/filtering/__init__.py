@@ -2,7 +2,7 @@
 
 from fgcloud.filtering.detectors import AUTO, METHODS, NoiseConfig, detect_array, parse_methods
 from fgcloud.filtering.outlier import FilterConfig, GaussianModel, classify, filter_array, fit_model, local_statistics
-from fgcloud.filtering.run import Action, FilterReport, FilterRun, auto_radius, run_filter
+from fgcloud.filtering.stage import Action, FilterReport, FilterRun, auto_radius, run_filter
 
 __all__ = [
     "AUTO",

@@ -66,7 +66,7 @@ class Predictor:
         if not self.needs_dtm:
             return 0.0
         from fgcloud.ground.dtm import GroundConfig
-        from fgcloud.ground.run import cloud_dtm
+        from fgcloud.ground.stage import cloud_dtm
 
         t = time.perf_counter()
         self.dtm = cloud_dtm(tiled, GroundConfig(**self.ground), progress)

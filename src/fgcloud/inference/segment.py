@@ -22,7 +22,7 @@ import numpy as np
 
 from fgcloud.choices import WriteMode, values
 from fgcloud.errors import ImplausibleLabels, OptionError, OutputError
-from fgcloud.ground.run import last_return
+from fgcloud.ground.stage import last_return
 from fgcloud.inference.backends import BACKENDS
 from fgcloud.inference.predict import (
     COMPILE_AUTO_POINTS,
@@ -338,7 +338,7 @@ class SegmentStage(Stage):
             dtm = self.predictor.dtm
             if dtm is None:  # a model without a DTM input: the guard computes one
                 from fgcloud.ground.dtm import GroundConfig
-                from fgcloud.ground.run import cloud_dtm
+                from fgcloud.ground.stage import cloud_dtm
 
                 dtm = cloud_dtm(tiled, GroundConfig(**self.predictor.ground))
             tally = Tally(self.predictor.class_map.names)

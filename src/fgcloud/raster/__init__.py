@@ -1,6 +1,6 @@
 """Rasters of point clouds (DTM, DSM, CHM, density, class) as GeoTIFF, streamed over the records.
 
-``fgcloud.raster.run`` holds the library function (``run_raster``, ``raster_band``); this package
+``fgcloud.raster.rasterize`` holds the library function (``run_raster``, ``raster_band``); this package
 imports nothing heavy, so that the CLI starts without numba or GDAL.
 """
 

@@ -33,7 +33,7 @@ from fgcloud.io import provenance
 from fgcloud.io.laswriter import AddedDimension, LasSink
 from fgcloud.io.reader import PointCloud, open_cloud
 from fgcloud.io.writer import OutputHeader, check_suffix, format_for, naming_write_errors, output_header
-from fgcloud.runner.run import Run
+from fgcloud.runner.outputs import Run
 from fgcloud.tiling.engine import PointColumns, convert_records
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud
 

@@ -58,7 +58,7 @@ def sample_config(p: dict):
 
 def ground_config(p: dict):
     from fgcloud.ground import GroundConfig
-    from fgcloud.ground.run import GroundRun
+    from fgcloud.ground.stage import GroundRun
 
     check_ranges("ground", p)
     cfg = GroundConfig(cell=p["cell"], slope=p["slope"], window=p["window"], threshold=p["threshold"],
@@ -84,16 +84,16 @@ def segment_config(p: dict):
 def make_stage(name: str, p: dict):
     """The pipeline stage of command ``name`` with parsed options ``p``."""
     if name == "filter":
-        from fgcloud.filtering.run import FilterStage
+        from fgcloud.filtering.stage import FilterStage
 
         cfg, run, auto, base = filter_config(p)
         return FilterStage(cfg, run, radius_auto=auto, base_cfg=base)
     if name == "sample":
-        from fgcloud.sampling.run import SampleStage
+        from fgcloud.sampling.stage import SampleStage
 
         return SampleStage(sample_config(p), p["jobs"])
     if name == "ground":
-        from fgcloud.ground.run import GroundStage
+        from fgcloud.ground.stage import GroundStage
 
         return GroundStage(*ground_config(p))
     if name == "segment":

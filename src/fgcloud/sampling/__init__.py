@@ -1,6 +1,6 @@
 """Point sampling: inverse-density (IDS), random, voxel, FPS; and the network's sampling chain."""
 
-from fgcloud.sampling.run import METHODS, SampleConfig, SampleReport, run_sample
+from fgcloud.sampling.stage import METHODS, SampleConfig, SampleReport, run_sample
 from fgcloud.spatial.sampling import (
     fps_indices,
     hash_uniform,

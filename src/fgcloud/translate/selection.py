@@ -10,7 +10,7 @@ A dimension is named as PDAL or laspy names it, in any case (``ReturnNumber``, `
 Returns: ``first`` is return number 1, ``last`` the return whose number equals the number of
 returns, ``only`` a single-return pulse, ``N`` return number N. A return of unknown number (0, in
 files that do not record returns) counts as first, last and only, as in ``ground``'s last-return
-rule (ground/run.py), so such a file is not emptied by ``--returns last``.
+rule (ground/stage.py), so such a file is not emptied by ``--returns last``.
 """
 
 from __future__ import annotations
