@@ -180,3 +180,45 @@ def test_a_one_file_run_into_a_catalog_folder_keeps_the_other_records(tmp_path):
     res = invoke("ground", f"{SHARED / GRID}/*.laz", "-o", out, "--resume", "--report", tmp_path / "r.json")
     assert res.exit_code == 0, res.output
     assert len(json.loads((tmp_path / "r.json").read_text())["skipped"]) == len(tiles)  # nothing redone
+
+
+def test_resume_redoes_an_input_rewritten_with_its_size_and_mtime_kept(tmp_path):
+    """The reviewer's case (issue 32, change detection): a tile rewritten in place (z - 50 m, every class 1), its
+    size the same and its mtime put back with ``touch -r``: --resume skipped it and kept the stale output."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for t in grid_tiles()[:3]:
+        las = laspy.read(t)
+        las.write(src / (t.stem + ".las"))
+    out = tmp_path / "out"
+    assert invoke("filter", "-q", src, "-o", out).exit_code == 0
+    victim = sorted(src.glob("*.las"))[1]
+    before = os.stat(victim)
+    las = laspy.read(victim)
+    las.z = las.z - 50
+    las.classification = np.ones(len(las.points), np.uint8)
+    las.write(victim)
+    os.utime(victim, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = os.stat(victim)
+    assert (after.st_size, after.st_mtime_ns) == (before.st_size, before.st_mtime_ns)
+    res = invoke("filter", "-q", src, "-o", out, "--resume", "--report", tmp_path / "r.json")
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert [Path(f["output"]).name for f in report["files"]] == [victim.name]
+    assert (np.asarray(laspy.read(out / victim.name).classification) != 0).any()
+
+
+def test_a_catalog_that_fails_before_its_first_file_leaves_no_folder_or_manifest(tmp_path):
+    """A corrupt file among good ones fails in the strips, before any file job: the new output folder held a
+    manifest of 'pending' entries only (reviewer finding)."""
+    src = tmp_path / "mix"
+    src.mkdir()
+    tiles = grid_tiles()[:2]
+    for t in tiles:
+        shutil.copy(t, src / t.name)
+    data = bytearray(tiles[0].read_bytes())
+    data[len(data) // 2:] = bytes(len(data) - len(data) // 2)  # the second half of its chunks zeroed
+    (src / "zz_corrupt.laz").write_bytes(data)
+    res = invoke("filter", "-q", src, "-o", tmp_path / "new" / "out")
+    assert res.exit_code == 2, res.output
+    assert not (tmp_path / "new").exists()

@@ -37,6 +37,7 @@ from fgcloud.errors import OptionError
 from fgcloud.io.reader import PointCloud
 from fgcloud.runner.report import strict_json
 from fgcloud.tiling.index import Entry, crs_key, index  # noqa: F401 (the catalog's index, re-exported)
+from fgcloud.tiling.records import stamp
 from fgcloud.tiling.tiled import BLOCK_DTYPE, Progress, to_block
 
 MANIFEST = ".fgcloud-manifest.json"
@@ -145,8 +146,15 @@ def _identity(path: str) -> tuple | None:
 
 
 def _input_facts(cloud: PointCloud) -> dict:
+    """What tells an input from another or from itself rewritten, for ``--resume``: size and modification time
+    (which ``touch -r`` sets back), and the device, inode, status-change time and a hash of the first 64 KiB
+    (header, VLRs, first points) that the passes of a run check (``tiling.records.stamp``)."""
     st = os.stat(cloud.path)
-    return {"input": os.path.abspath(cloud.name), "input_size": st.st_size, "input_mtime_ns": st.st_mtime_ns}
+    facts = {"input": os.path.abspath(cloud.name), "input_size": st.st_size, "input_mtime_ns": st.st_mtime_ns}
+    if (now := stamp(cloud)) is not None:
+        dev, ino, _, _, ctime_ns, digest = now
+        facts.update(input_device=dev, input_inode=ino, input_ctime_ns=ctime_ns, input_head_blake2b=digest.hex())
+    return facts
 
 
 @dataclass
@@ -171,7 +179,8 @@ class Manifest:
             doc = {}
         doc = doc if isinstance(doc, dict) else {}
         files, pending = doc.get("files", {}), doc.get("pending", [])
-        return cls(folder, options, files if isinstance(files, dict) else {},
+        files = {k: v for k, v in files.items() if isinstance(v, dict)} if isinstance(files, dict) else {}
+        return cls(folder, options, files,
                    [p for p in pending if isinstance(p, str)] if isinstance(pending, list) else [])
 
     def ours(self, target: str) -> bool:
@@ -373,11 +382,7 @@ def run_catalog(clouds: list[PointCloud], folder: str, stage_args: list, options
 
 
 def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, progress, executor, crop):
-    from fgcloud import signals
-    from fgcloud.io import provenance
     from fgcloud.io.writer import check_target
-    from fgcloud.signals import committed, committed_elsewhere, more_work
-    from fgcloud.workdir import WorkFolder
 
     targets = check_names(clouds, folder)
     entries = index(clouds)
@@ -396,9 +401,30 @@ def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, p
     for i in todo:  # every output is checked before any work, not when its turn comes; --resume replaces only
         # this folder's own outputs (recorded or pending), never a file it did not write
         check_target(targets[i], clouds, options.force or (resume and manifest.ours(targets[i])))
+    def tidy() -> None:  # every committed output is in the manifest, also when the run stops on an error or signal
+        if manifest.files or had_manifest:
+            manifest.flush()
+        else:  # nothing committed into a folder that had no manifest: leave none behind
+            (out_dir / MANIFEST).unlink(missing_ok=True)
+
     if todo:
         manifest.pending = sorted(set(manifest.pending) | {Path(targets[i]).name for i in todo})
         manifest.flush()
+    try:
+        return _catalog_work(clouds, out_dir, stage_args, options, todo, targets, entries, manifest, report,
+                             t0, progress, executor, crop)
+    finally:
+        tidy()
+
+
+def _catalog_work(clouds, out_dir, stage_args, options, todo, targets, entries, manifest, report, t0, progress,
+                  executor, crop):
+    """The strips, then the file jobs, of ``_run_catalog``; a stop records what the workers committed."""
+    from fgcloud import signals
+    from fgcloud.io import provenance
+    from fgcloud.signals import committed, committed_elsewhere, more_work
+    from fgcloud.workdir import WorkFolder
+
     width = strip_width(_stages_for(stage_args), entries)
     origin = tuple(float(v) for v in np.floor([min(e.lo[0] for e in entries), min(e.lo[1] for e in entries), 0.0]))
     report.strips["width_m"] = width
@@ -447,11 +473,6 @@ def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, p
             if getattr(executor, "remote", False):  # its running tasks go on: more outputs may land
                 signals.outputs_may_grow()
             raise
-        finally:  # every committed output is in the manifest, also when the run stops on an error or signal
-            if manifest.files or had_manifest:
-                manifest.flush()
-            else:  # nothing committed into a folder that had no manifest: leave none behind
-                (out_dir / MANIFEST).unlink(missing_ok=True)
     report.files.sort(key=lambda r: r["index"])
     report.timings["total"] = time.perf_counter() - t0
     report.warnings = [w for c in clouds for w in c.warnings]

@@ -86,7 +86,7 @@ class RecordStore:
 
 
 
-def _stamp(cloud: PointCloud) -> tuple | None:
+def stamp(cloud: PointCloud) -> tuple | None:
     """What tells the input file from another or from itself rewritten, cheaply: its device and inode (a
     file renamed over it), size, modification and status-change times in ns (``os.utime`` can set the first
     back, not the second), and a hash of its first STAMP_BYTES (the header, the VLRs and the first points:
@@ -99,3 +99,6 @@ def _stamp(cloud: PointCloud) -> tuple | None:
         return None
     digest = hashlib.blake2b(head, digest_size=16).digest()
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns, digest
+
+
+_stamp = stamp  # the name the tiler's passes (and their tests) use
