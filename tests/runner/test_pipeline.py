@@ -82,3 +82,42 @@ def test_run_option_errors_are_one_line(tmp_path):
         assert res.exit_code == 2, (args, res.output)
         assert message in res.stderr and len(res.stderr.strip().splitlines()) == 1, (args, res.stderr)
     assert not (tmp_path / "o.laz").exists()
+
+
+#: the run's part of every stage command's report (``StageReport``); the rest are the stage's figures
+RUN_KEYS = {"warnings", "timings_s", "inputs", "outputs"}
+#: each command's ``--report`` keys, in their order, as before the one stage contract (``run_stage``, issue 30)
+REPORT_KEYS = {
+    "filter": ["points_in", "kept", "rejected", "rejected_isolated", "rejected_gaussian", "rejected_by", "methods",
+               "noise", "action", "config", "radius_auto", "density_per_m2", "model", "tiles", "jobs", "tile_points",
+               "run", "added_dims", "warnings", "timings_s", "inputs", "outputs"],
+    "sample": ["points_in", "kept", "config", "radius", "density_source", "tiles", "tile_independent", "jobs",
+               "tile_points", "warnings", "timings_s", "inputs", "outputs"],
+    "ground": ["points", "ground", "reclassified_ground_to_unclassified", "cell", "raster", "object_cells",
+               "plateau_cells", "density_per_m2", "config", "run", "timings", "inputs", "outputs", "added_dims",
+               "warnings"],
+    "segment": ["points", "tiles", "device", "backend", "threads", "weights", "tile_points", "halo", "class_counts",
+                "autocast_fallbacks", "added_dims", "domain", "plausibility", "timings_s", "seconds_per_1e5",
+                "warnings", "inputs", "outputs"],
+    "translate": ["points_in", "points_out", "config", "crs", "timings_s", "inputs", "outputs", "warnings"],
+}
+OPTIONS = {"sample": ["--ratio", "0.5"], "ground": ["--hag"], "segment": ["--device", "cpu", "--no-split-vegetation"]}
+
+
+@pytest.mark.parametrize("command", list(REPORT_KEYS))
+def test_a_stage_command_reports_its_figures_and_the_run(tmp_path, command, tiny_weights):
+    """One ``run_stage`` for every stage command: its report keeps its keys and their order, carries the run's
+    inputs, outputs and timings, and its figures are the stage's entry in ``fgcloud run``'s report."""
+    src = FIXTURES / "warsaw_small.las"
+    opts = OPTIONS.get(command, []) + (["--weights", str(tiny_weights)] if command == "segment" else [])
+    res = invoke(command, src, "-o", tmp_path / "out.las", "-q", "--report", tmp_path / "r.json", *opts)
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert list(report) == REPORT_KEYS[command]
+    assert report["inputs"] == [str(src)] and report["outputs"] == [str(tmp_path / "out.las")]
+    assert {"read", "write", "total"} <= set(report.get("timings_s", report.get("timings")))
+    res = invoke("run", src, "-o", tmp_path / "run.las", "-q", "--report", tmp_path / "run.json", command, *opts)
+    assert res.exit_code == 0, res.output
+    (entry,) = json.loads((tmp_path / "run.json").read_text())["stages"]
+    own = {k: v for k, v in entry.items() if k not in ("stage", "timings_s", "seconds_per_1e5")}
+    assert own and all(report[k] == v for k, v in own.items() if k not in RUN_KEYS), command

@@ -43,7 +43,7 @@ from fgcloud.filtering.outlier import (
 )
 from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
-from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, StageContext, run_pipeline
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageContext, StageReport, run_stage
 from fgcloud.tiling.engine import convert_records, map_tiles, scatter
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, Tile, to_block
 
@@ -88,7 +88,7 @@ class FilterRun:
 
 
 @dataclass
-class FilterReport:
+class FilterReport(StageReport):
     points_in: int = 0
     kept: int = 0
     rejected_isolated: int = 0
@@ -102,12 +102,8 @@ class FilterReport:
     radius_auto: bool = False
     density_per_m2: float = 0.0
     tiles: int = 0
-    timings: dict = field(default_factory=dict)
-    outputs: list = field(default_factory=list)
-    inputs: list = field(default_factory=list)
     run: dict = field(default_factory=dict)
     added_dims: list = field(default_factory=list)
-    warnings: list = field(default_factory=list)
 
     @property
     def rejected(self) -> int:
@@ -129,23 +125,19 @@ class FilterReport:
 
     def stage_dict(self) -> dict:
         """The filter's own figures (a stage of ``fgcloud run``)."""
-        return {"points_in": self.points_in, "kept": self.kept, "rejected": self.rejected,
-                "rejected_isolated": self.rejected_isolated, "rejected_gaussian": self.rejected_gaussian,
-                "rejected_by": self.rejected_by, "methods": self.methods, "noise": self.noise,
-                "action": self.run.get("action"), "config": self.config, "radius_auto": self.radius_auto,
-                "density_per_m2": self.density_per_m2, "model": self.model, "tiles": self.tiles,
-                "run": self.run, "added_dims": self.added_dims}
+        return self._figures()
 
     def to_dict(self) -> dict:
-        """The JSON report (``--report``)."""
+        """The JSON report (``--report``): the figures with the jobs and tile size, then the run's."""
+        return {**self._figures(jobs=self.run.get("jobs"), tile_points=self.run.get("tile_points")), **self.run_dict()}
+
+    def _figures(self, **options) -> dict:
         return {"points_in": self.points_in, "kept": self.kept, "rejected": self.rejected,
                 "rejected_isolated": self.rejected_isolated, "rejected_gaussian": self.rejected_gaussian,
                 "rejected_by": self.rejected_by, "methods": self.methods, "noise": self.noise,
                 "action": self.run.get("action"), "config": self.config, "radius_auto": self.radius_auto,
-                "density_per_m2": self.density_per_m2, "model": self.model, "tiles": self.tiles,
-                "jobs": self.run.get("jobs"), "tile_points": self.run.get("tile_points"), "run": self.run,
-                "added_dims": self.added_dims, "warnings": self.warnings, "timings_s": self.timings,
-                "inputs": self.inputs, "outputs": self.outputs}
+                "density_per_m2": self.density_per_m2, "model": self.model, "tiles": self.tiles, **options,
+                "run": self.run, "added_dims": self.added_dims}
 
 
 def auto_radius(density: float) -> float:
@@ -390,13 +382,7 @@ def run_filter(
     options = PipelineOptions(tile_points=run.tile_points, force=run.force, tmp_dir=run.tmp_dir, report=report_path,
                               merge=merge)
 
-    def finish(pipe: PipelineReport) -> dict:
-        rep = stage.rep
-        rep.timings, rep.inputs, rep.outputs, rep.warnings = pipe.timings, pipe.inputs, pipe.outputs, pipe.warnings
-        rep.kept = rep.points_in - rep.rejected
-        return rep.to_dict()
-
-    pipe = run_pipeline(clouds, output, [stage], options, progress, finish)
+    pipe = run_stage(stage, clouds, output, options, progress)
     if run.action is Action.remove and pipe.points_out != stage.rep.kept:
         raise OutputError(f"internal error: wrote {pipe.points_out} points, kept {stage.rep.kept}")
     return stage.rep

@@ -14,7 +14,7 @@ pulse that went on after it did not stop on the ground; PDAL's SMRF default too)
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from fgcloud.errors import OptionError
 from fgcloud.ground.dtm import LOWEST, Dtm, GroundConfig, RasterGrid, build_dtm
 from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
-from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, run_pipeline
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageReport, run_stage
 from fgcloud.tiling.engine import convert_records
 from fgcloud.tiling.tiled import Progress, TiledCloud, to_block
 
@@ -48,7 +48,7 @@ class GroundRun:
 
 
 @dataclass
-class GroundReport:
+class GroundReport(StageReport):
     points: int = 0
     ground: int = 0
     reclassified_ground_to_unclassified: int = 0
@@ -59,14 +59,19 @@ class GroundReport:
     density_per_m2: float = 0.0
     config: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
-    timings: dict = field(default_factory=dict)
-    inputs: list = field(default_factory=list)
-    outputs: list = field(default_factory=list)
     added_dims: list = field(default_factory=list)
-    warnings: list = field(default_factory=list)
+
+    def stage_dict(self) -> dict:
+        run = {f.name for f in fields(StageReport)}
+        return {k: v for k, v in asdict(self).items() if k not in run}
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The JSON report (``--report``): its keys, in their order, as before the base report (``timings``, not
+        ``timings_s``)."""
+        own = self.stage_dict()
+        added = own.pop("added_dims")
+        return {**own, "timings": self.timings, "inputs": self.inputs, "outputs": self.outputs, "added_dims": added,
+                "warnings": self.warnings}
 
 
 def cloud_dtm(tiled: TiledCloud, cfg: GroundConfig, progress: Progress | None = None) -> Dtm:
@@ -164,21 +169,13 @@ class GroundStage(Stage):
 
     def report(self) -> dict:
         self.rep.added_dims = [d.name for d in self.added_dims()]
-        d = self.rep.to_dict()
-        return {"stage": self.name, **{k: v for k, v in d.items() if k not in ("inputs", "outputs", "timings", "warnings")}}
+        return {"stage": self.name, **self.rep.stage_dict()}
 
 
 def run_ground(clouds: list[PointCloud], output: str, cfg: GroundConfig, run: GroundRun, *,
                progress: Progress | None = None, report_path: str | None = None, merge: bool = False) -> GroundReport:
     """Classify ground and add heights above ground for ``clouds`` (one cloud) into ``output``."""
     stage = GroundStage(cfg, run)
-
-    def finish(pipe: PipelineReport) -> dict:
-        rep = stage.rep
-        rep.timings, rep.inputs, rep.outputs, rep.warnings = pipe.timings, pipe.inputs, pipe.outputs, pipe.warnings
-        rep.added_dims = [d.name for d in stage.added_dims()]
-        return rep.to_dict()
-
-    run_pipeline(clouds, output, [stage], PipelineOptions(force=run.force, tmp_dir=run.tmp_dir, report=report_path,
-                                                          merge=merge), progress, finish)
+    run_stage(stage, clouds, output, PipelineOptions(force=run.force, tmp_dir=run.tmp_dir, report=report_path,
+                                                     merge=merge), progress)
     return stage.rep

@@ -36,7 +36,7 @@ from fgcloud.inference.predict import (
 from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
 from fgcloud.models.pretrained import DEFAULT, PRETRAINED, resolve_weights
-from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, StageContext, run_pipeline
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageContext, StageReport, run_stage
 from fgcloud.tiling.engine import convert_records, gather, release_pages, scatter
 from fgcloud.tiling.tiled import DEFAULT_TILE_POINTS, Progress, TiledCloud
 
@@ -101,7 +101,7 @@ class SegmentRun:
 
 
 @dataclass
-class SegmentReport:
+class SegmentReport(StageReport):
     points: int = 0
     tiles: int = 0
     device: str = "cpu"
@@ -109,14 +109,10 @@ class SegmentReport:
     threads: int = 0
     weights: str = ""
     class_counts: dict = field(default_factory=dict)
-    timings: dict = field(default_factory=dict)
-    outputs: list = field(default_factory=list)
     autocast_fallbacks: int = 0  # tiles re-run in float32 after a reduced-precision overflow
-    inputs: list = field(default_factory=list)
     tile_points: int = DEFAULT_TILE_POINTS
     halo: float = 10.0
     added_dims: list = field(default_factory=list)
-    warnings: list = field(default_factory=list)
     domain: dict = field(default_factory=dict)  # what the input looks like to the model (domain_check)
     plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
 
@@ -127,10 +123,6 @@ class SegmentReport:
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
                 "timings_s": self.timings, "seconds_per_1e5": per_1e5(self.timings, self.points)}
-
-    def to_dict(self) -> dict:
-        """The JSON report (``--report``)."""
-        return {**self.stage_dict(), "warnings": self.warnings, "inputs": self.inputs, "outputs": self.outputs}
 
 
 #: one-off costs of a run, whatever its size: reported in seconds, never scaled per point
@@ -401,17 +393,9 @@ def run_segment(clouds: list[PointCloud], output: str, run: SegmentRun, progress
                 predictor: Predictor | None = None, report_path: str | None = None, merge: bool = False) -> SegmentReport:
     """Segment ``clouds`` (one cloud; one output per input) into ``output``."""
     stage = SegmentStage(run, predictor)
-
-    def finish(pipe: PipelineReport) -> dict:
-        stage.report()
-        rep = stage.rep
-        rep.timings = {**pipe.timings, **stage.timings}
-        rep.inputs, rep.outputs, rep.warnings = pipe.inputs, pipe.outputs, pipe.warnings
-        return rep.to_dict()
-
-    pipe = run_pipeline(clouds, output, [stage], PipelineOptions(tile_points=run.tile_points, force=run.force,
-                                                                 tmp_dir=run.tmp_dir, report=report_path, merge=merge),
-                        progress, finish)
+    pipe = run_stage(stage, clouds, output, PipelineOptions(tile_points=run.tile_points, force=run.force,
+                                                            tmp_dir=run.tmp_dir, report=report_path, merge=merge),
+                     progress)
     if pipe.points_out != stage.rep.points:
         raise OutputError(f"internal error: wrote {pipe.points_out} of {stage.rep.points} points")
     return stage.rep

@@ -1,7 +1,7 @@
 """The one workflow every command runs: decode once, tile once, run the stages, write once.
 
-A command (``fgcloud filter``, ``sample``, ``ground``, ``segment``) or a chain of them (``fgcloud
-run IN -o OUT filter ... segment ...``) is a list of :class:`Stage`. ``run_pipeline``:
+A command (``fgcloud filter``, ``sample``, ``ground``, ``segment``, ``translate``: ``run_stage``) or a
+chain of them (``fgcloud run IN -o OUT filter ... segment ...``) is a list of :class:`Stage`. ``run_pipeline``:
 
 1. checks every output (``Run``), opens a locked work folder;
 2. decodes the inputs once (``TiledCloud.decode``: record cache, histograms);
@@ -67,6 +67,8 @@ class Stage:
     removes_points = False
     reads: frozenset[str] = frozenset()
     writes: frozenset[str] = frozenset()
+    #: the stage's figures as its own command reports them (``run_stage``)
+    rep: StageReport
 
     def added_dims(self) -> list[AddedDimension]:
         return []
@@ -108,6 +110,36 @@ class Stage:
         """An upper bound of ``halo`` before the cloud is decoded, for a cloud of at least ``density``
         points per m2 (a catalog's strips of neighbouring points must be this wide)."""
         return None
+
+
+@dataclass
+class StageReport:
+    """What a stage's command reports beside the stage's own figures: the run's timings, inputs, outputs and
+    warnings, taken from the pipeline's report by ``run_stage``. A subclass holds the figures (``stage_dict``,
+    the stage's entry in ``fgcloud run``'s report too) and may order its JSON otherwise (``to_dict``)."""
+
+    timings: dict = field(default_factory=dict)
+    inputs: list = field(default_factory=list)
+    outputs: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+    def stage_dict(self) -> dict:
+        """The stage's own figures."""
+        return {}
+
+    def run_dict(self) -> dict:
+        """The run's part of the JSON report."""
+        return {"warnings": self.warnings, "timings_s": self.timings, "inputs": self.inputs, "outputs": self.outputs}
+
+    def to_dict(self) -> dict:
+        """The JSON report (``--report``): the stage's figures, then the run's."""
+        return {**self.stage_dict(), **self.run_dict()}
+
+    def take(self, pipe: PipelineReport) -> None:
+        """The run's part from the pipeline's report; timings the stage keeps itself (segment: the model's load,
+        the network) are added to the pipeline's."""
+        self.timings = {**pipe.timings, **self.timings}
+        self.inputs, self.outputs, self.warnings = pipe.inputs, pipe.outputs, pipe.warnings
 
 
 @dataclass
@@ -208,6 +240,18 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
         report.warnings = [w for c in clouds for w in c.warnings]
         job.finish(finish(report) if finish else report.to_dict())
     return report
+
+
+def run_stage(stage: Stage, clouds: list[PointCloud], output: str, options: PipelineOptions,
+              progress: Progress | None = None) -> PipelineReport:
+    """``stage`` as its own command: the pipeline over it alone, with the stage's report (``stage.rep``,
+    final once the pipeline has asked for ``stage.report()``) as the JSON written with the outputs."""
+
+    def finish(pipe: PipelineReport) -> dict:
+        stage.rep.take(pipe)
+        return stage.rep.to_dict()
+
+    return run_pipeline(clouds, output, [stage], options, progress, finish)
 
 
 def _run_segment(clouds: list[PointCloud], part: list[Stage], targets: list[str] | None, side: list, stages, job: Run,

@@ -25,7 +25,7 @@ import numpy as np
 from fgcloud.choices import Method, values
 from fgcloud.errors import OptionError
 from fgcloud.io import PointCloud
-from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, StageContext, run_pipeline
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageContext, StageReport, run_stage
 from fgcloud.spatial.sampling import (
     ALL,
     fps_indices,
@@ -80,7 +80,7 @@ class SampleConfig:
 
 
 @dataclass
-class SampleReport:
+class SampleReport(StageReport):
     points_in: int = 0
     kept: int = 0
     config: dict = field(default_factory=dict)
@@ -88,23 +88,16 @@ class SampleReport:
     density_source: str | None = None
     tiles: int = 0
     tile_independent: bool = True
-    timings: dict = field(default_factory=dict)
-    outputs: list = field(default_factory=list)
-    inputs: list = field(default_factory=list)
     jobs: int = 1
     tile_points: int = DEFAULT_TILE_POINTS
-    warnings: list = field(default_factory=list)
 
     def stage_dict(self) -> dict:
         return {"points_in": self.points_in, "kept": self.kept, "config": self.config, "radius": self.radius,
                 "density_source": self.density_source, "tiles": self.tiles, "tile_independent": self.tile_independent}
 
     def to_dict(self) -> dict:
-        """The JSON report (``--report``)."""
-        return {"points_in": self.points_in, "kept": self.kept, "config": self.config, "radius": self.radius,
-                "density_source": self.density_source, "tiles": self.tiles,
-                "tile_independent": self.tile_independent, "jobs": self.jobs, "tile_points": self.tile_points,
-                "warnings": self.warnings, "timings_s": self.timings, "inputs": self.inputs, "outputs": self.outputs}
+        """The JSON report (``--report``): the figures, the jobs and tile size, then the run's."""
+        return {**self.stage_dict(), "jobs": self.jobs, "tile_points": self.tile_points, **self.run_dict()}
 
 
 def _density_tile(tile: Tile, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -248,14 +241,8 @@ def run_sample(clouds: list[PointCloud], output: str, cfg: SampleConfig, *, jobs
     """Sample ``clouds`` (one cloud) into ``output``; see the module docstring for guarantees."""
     stage = SampleStage(cfg, jobs)
     stage.rep.tile_points = tile_points
-
-    def finish(pipe: PipelineReport) -> dict:
-        rep = stage.rep
-        rep.timings, rep.inputs, rep.outputs, rep.warnings = pipe.timings, pipe.inputs, pipe.outputs, pipe.warnings
-        return rep.to_dict()
-
-    run_pipeline(clouds, output, [stage], PipelineOptions(tile_points=tile_points, force=force, tmp_dir=tmp_dir,
-                                                           report=report_path, merge=merge), progress, finish)
+    run_stage(stage, clouds, output, PipelineOptions(tile_points=tile_points, force=force, tmp_dir=tmp_dir,
+                                                     report=report_path, merge=merge), progress)
     return stage.rep
 
 

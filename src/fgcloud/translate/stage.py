@@ -16,7 +16,7 @@ import numpy as np
 
 from fgcloud.io.reader import PointCloud
 from fgcloud.io.writer import OutputHeader, output_header
-from fgcloud.runner.pipeline import PipelineOptions, PipelineReport, Stage, run_pipeline
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageReport, run_stage
 from fgcloud.tiling.engine import convert_records
 from fgcloud.tiling.tiled import Progress
 from fgcloud.translate import reproject
@@ -45,19 +45,20 @@ class TranslateConfig:
 
 
 @dataclass
-class TranslateReport:
+class TranslateReport(StageReport):
     points_in: int = 0
     points_out: int = 0
     config: dict = field(default_factory=dict)
     crs: dict = field(default_factory=dict)
-    timings: dict = field(default_factory=dict)
-    inputs: list = field(default_factory=list)
-    outputs: list = field(default_factory=list)
-    warnings: list = field(default_factory=list)
+
+    def stage_dict(self) -> dict:
+        return {"points_in": self.points_in, "points_out": self.points_out, "config": self.config, "crs": self.crs}
 
     def to_dict(self) -> dict:
-        return {"points_in": self.points_in, "points_out": self.points_out, "config": self.config, "crs": self.crs,
-                "timings_s": self.timings, "inputs": self.inputs, "outputs": self.outputs, "warnings": self.warnings}
+        """The JSON report (``--report``): the figures, then the run's (warnings last, as before the base report)."""
+        run = self.run_dict()
+        warnings = run.pop("warnings")
+        return {**self.stage_dict(), **run, "warnings": warnings}
 
 
 class TranslateStage(Stage):
@@ -134,12 +135,6 @@ def run_translate(clouds: list[PointCloud], output: str, cfg: TranslateConfig, *
     for cloud in clouds:  # a missing CRS, a geographic target, a range over no dimension: before any work
         cfg.selection.check(cloud.header.point_format, cloud.name)
         stage.header(cloud, [])
-
-    def finish(pipe: PipelineReport) -> dict:
-        rep = stage.rep
-        rep.timings, rep.inputs, rep.outputs, rep.warnings = pipe.timings, pipe.inputs, pipe.outputs, pipe.warnings
-        return rep.to_dict()
-
-    run_pipeline(clouds, output, [stage], PipelineOptions(force=force, tmp_dir=tmp_dir, report=report_path,
-                                                          merge=merge), progress, finish)
+    run_stage(stage, clouds, output, PipelineOptions(force=force, tmp_dir=tmp_dir, report=report_path, merge=merge),
+              progress)
     return stage.rep
