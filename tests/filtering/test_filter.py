@@ -155,3 +155,15 @@ def test_report_fields(tmp_path):
     assert set(rep.timings) >= {"read", "tile", "filter", "write", "total"}
     assert rep.kept + rep.rejected == rep.points_in
     json.dumps(rep.model)
+
+
+def test_the_auto_radius_does_not_rebind_the_parameters(tmp_path):
+    """--radius auto: the radius of the cloud's density goes into ``cfg_``; ``cfg`` stays as given (None), so the
+    same stage on another cloud derives its radius again (scikit-learn's rule: parameters stay as given)."""
+    from fgcloud.filtering.stage import FilterStage
+    from fgcloud.runner.pipeline import PipelineOptions, run_stage
+
+    stage = FilterStage(None, FilterRun(), radius_auto=True, base_cfg={})  # the paper's method: a radius
+    run_stage(stage, [open_cloud(FIXTURE)], str(tmp_path / "out.laz"), PipelineOptions(tmp_dir=str(tmp_path)))
+    assert stage.cfg is None and stage.cfg_.radius > 0
+    assert stage.rep.config["radius"] == stage.cfg_.radius

@@ -188,6 +188,8 @@ class FilterStage(Stage):
             raise OptionError("--rejected only applies to --action remove (other actions keep every point; the "
                               "default is classify)")
         self.cfg, self.run_opts, self.radius_auto, self.base_cfg = cfg, run, radius_auto, base_cfg or {}
+        #: the paper's parameters for this cloud (``setup``): ``cfg``, or with ``--radius auto`` the radius of its density
+        self.cfg_: FilterConfig | None = cfg
         self.noise = noise
         self.noise_code = run.noise_code()
         self.removes_points = run.action is Action.remove
@@ -213,10 +215,9 @@ class FilterStage(Stage):
 
     def setup(self, ctx: StageContext) -> None:
         density = ctx.tiled.surface_density()
-        if self.radius_auto:
-            self.cfg = FilterConfig(radius=auto_radius(density), **self.base_cfg)
+        self.cfg_ = FilterConfig(radius=auto_radius(density), **self.base_cfg) if self.radius_auto else self.cfg
         self.rep.density_per_m2 = density
-        self.rep.config = self.cfg.to_dict() if self.cfg is not None and self.paper else {}
+        self.rep.config = self.cfg_.to_dict() if self.cfg_ is not None and self.paper else {}
         self.tiled = ctx.tiled
         if self.noise.rasters:
             t = time.perf_counter()
@@ -224,7 +225,7 @@ class FilterStage(Stage):
             ctx.time("noise_rasters", t)
 
     def halo(self) -> float | None:
-        h = [self.cfg.radius] if self.paper else []
+        h = [self.cfg_.radius] if self.paper else []
         if self.noise.tiles:
             h.append(self.noise.halo())
         return max(h) if h else None
@@ -239,7 +240,7 @@ class FilterStage(Stage):
 
     def run(self, ctx: StageContext) -> None:
         t = time.perf_counter()
-        cols, cfg = ctx.columns, self.cfg
+        cols, cfg = ctx.columns, self.cfg_
         self.rep.tiles = len(ctx.tiled.tiles)
         self.rep.points_in = ctx.tiled.n_points
         self._codes: tuple[int, np.ndarray, np.ndarray] | None = None
@@ -281,7 +282,7 @@ class FilterStage(Stage):
             flags = np.zeros(n, np.uint8)
             if self.paper:
                 codes = classify(np.asarray(self.count[start : start + n]), np.asarray(self.mean[start : start + n]),
-                                 self.model, self.cfg)
+                                 self.model, self.cfg_)
                 self.rep.rejected_isolated += int((codes == ISOLATED).sum())
                 self.rep.rejected_gaussian += int((codes == GAUSSIAN).sum())
                 flags[codes != KEPT] |= PAPER
