@@ -52,3 +52,25 @@ def test_stats_prints_integer_ranges_as_integers_and_says_when_colour_is_absent(
     assert rows["intensity range"] == "64, 2,562"  # the shipped IGN sample
     assert rows["red range"] == "0 (all zero: no colour recorded)"
     assert "." in rows["gps_time range"]
+
+
+def test_two_outputs_on_stdout_are_refused(tmp_path):
+    """``-o - --rejected -`` wrote two LAZ files one after the other on stdout, exit 0 (a reader downstream saw
+    the first only: the rejected points vanished)."""
+    from tests.conftest import SAMPLE
+
+    res = runner.invoke(app, ["filter", str(SAMPLE), "-o", "-", "--rejected", "-", "--action", "remove"])
+    assert res.exit_code == 2 and "two outputs" in res.stderr and not res.stdout_bytes, res.output
+
+
+@pytest.mark.parametrize("side", [["segment", "--preview", "/proc/p.png"], ["ground", "--dtm", "/sys/d.tif"]])
+def test_a_side_output_that_cannot_be_written_stops_the_run_before_any_output(tmp_path, side, tiny_weights):
+    """As root, ``os.access`` says yes to /proc and /sys: the points were committed, then the preview or the
+    DTM failed (exit 2 with the output on disk). A file is now made and removed in each output's folder first."""
+    from tests.conftest import SAMPLE
+
+    command, *extra = side
+    weights = ["-w", str(tiny_weights)] if command == "segment" else []
+    res = runner.invoke(app, [command, str(SAMPLE), "-o", str(tmp_path / "o.laz"), *extra, *weights, "-q"])
+    assert res.exit_code == 2 and "cannot write in folder" in res.stderr, res.output
+    assert not any(tmp_path.iterdir())

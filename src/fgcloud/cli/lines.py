@@ -60,10 +60,9 @@ def _without_asides(text: str) -> str:
 
 def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: str | None = None) -> str:
     """``prefix + text + tail`` on one line of at most LINE_WIDTH characters. A longer text loses its file's
-    folders; then, when the first clause and the last (what is wrong and what to do) fit, the clauses between
-    them (and if need be the asides `` (...)`` of those two, the lead-in of the last); else, in turn, an aside
-    that ends it, its last clauses (``; ...``), its other asides (the last first), the end of its first (at a
-    comma). What was left out is marked `` …`` and the line says where the whole text is (``report``, else
+    folders; then, when its leading clauses (the figures) and the last (what to do) fit without what is between
+    them (the asides `` (...)`` of the first, the lead-in of the last, if need be), that; else, in turn, its
+    asides (the last first), its last clauses (``; ...``), the end of its first (at a comma). What was left out is marked `` …`` and the line says where the whole text is (``report``, else
     ``whole``), when there is room for it."""
     text = " ".join(text.split())  # one line, whatever the message held
 
@@ -81,21 +80,19 @@ def short_line(prefix: str, text: str, report=None, *, tail: str = "", whole: st
     clauses = text.split("; ")
     if len(clauses) >= 2 and clauses[0].find(": ") < len(clauses[0]):
         # what is wrong and what to do: the first clause and the last (the remedy), less their asides if need be
-        first, last = clauses[0], clauses[-1]
+        last = clauses[-1]
         remedy = last.split(": ", 1)[-1]  # "labels may be poor: try --weights X" -> "try --weights X"
         ends = (last, _without_asides(last), remedy, _without_asides(remedy))
-        for a, b in [(a, b) for a in (first, _without_asides(first)) for b in ends]:
+        # every figure (the leading clauses) and the remedy, when they fit; else the figures come first, below
+        heads = ("; ".join(clauses[:-1]), "; ".join(_without_asides(c) for c in clauses[:-1]))
+        for a, b in [(a, b) for a in heads for b in ends]:
             body = f"{a} … {b}"
             if fits(body):
                 return prefix + body + tail + (hint if fits(body, hint) else "")
-    # a remedy at the very end goes first, then the last clauses, then the asides inside what is left (the
-    # training ranges beside a figure say more than a remedy: "density 0.017 pt/m2 (trained on 0.1-39)")
-    while not fits(text, " …") and text.endswith(")") and (shorter := _without_last_aside(text)) != text:
+    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
         text = shorter
     while not fits(text, " …") and text.rfind("; ") > text.find(": "):  # never into the file's name
         text = text[: text.rfind("; ")]
-    while not fits(text, " …") and (shorter := _without_last_aside(text)) != text:
-        text = shorter
     if not fits(text, " …"):  # one clause too long: cut at a comma (else a word), leaving room for the hint
         budget = LINE_WIDTH - len(prefix + tail + hint) - 2
         comma = text.rfind(", ", 0, budget)

@@ -244,11 +244,28 @@ def check_target(target: str | Path, inputs: Sequence[PointCloud | str | os.Path
         raise OutputError(f"{label}: folder {path.parent} does not exist")
     if not os.access(path.parent, os.W_OK | os.X_OK):
         raise OutputError(f"{label}: folder {path.parent} is not writable")
+    _probe(path.parent, label)
+
+
+def _probe(folder: Path, label: str) -> None:
+    """Create and remove a file in ``folder``: ``os.access`` says yes to root everywhere (``/proc``, ``/sys``, a
+    read-only mount), and a side output (``--preview``, ``--dtm``) that fails after the points were committed
+    broke "all outputs or none"."""
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".fgcloud-", suffix=".part", dir=folder)
+    except OSError as exc:
+        raise OutputError(f"{label}: cannot write in folder {folder}: {exc.strerror or exc}") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def check_distinct(targets: Sequence[str | Path | None]) -> None:
     """Refuse two outputs of one run (points, rejected points, report, preview) on the same file."""
     seen: dict[str, str] = {}
+    if sum(t is not None and str(t) == STDIO for t in targets) > 1:  # two files one after the other on stdout
+        raise OptionError("-: given as two outputs of the same run (standard output holds one)")
     for t in targets:
         if t is None or str(t) == STDIO:
             continue
