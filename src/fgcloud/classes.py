@@ -141,9 +141,12 @@ def class_sources() -> dict[str, dict[int, str]]:
 
 
 def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
-    """Class codes from an option's comma-separated text (``"2,6"``); () for ``""`` or ``"none"``."""
-    if not text or text.strip().lower() == "none":
+    """Class codes from an option's comma-separated text (``"2,6"``); () for None (not given) or ``"none"``. An
+    empty text is refused: ``--keep-classes "$CODES"`` with CODES unset would drop a safeguard unseen."""
+    if text is None or text.strip().lower() == "none":
         return ()
+    if not text.strip():
+        raise OptionError(f"{option} '': empty; give class codes (e.g. 7,18) or 'none'")
     try:
         out = tuple(int(c) for c in text.split(",") if c.strip())
     except ValueError:

@@ -18,6 +18,8 @@ import stat
 import tempfile
 from pathlib import Path
 
+from fgcloud.errors import OptionError
+
 PREFIX = "fgcloud-"
 LOCK = ".fgcloud-lock"
 #: mkdtemp's names: the prefix and 8 characters of [a-z0-9_]
@@ -26,6 +28,8 @@ _NAME = re.compile(r"^fgcloud-[a-z0-9_]{8}$")
 
 def make_workdir(base: str | os.PathLike[str] | None = None) -> tuple[Path, int]:
     """A fresh locked work folder and the descriptor holding its lock (close it to release)."""
+    if base is not None and not str(base).strip():  # "" is the current folder: --tmp-dir "$T" with T unset
+        raise OptionError("--tmp-dir '': empty; give a folder (or leave it out for the system temp folder)")
     folder = Path(tempfile.mkdtemp(prefix=PREFIX, dir=base))
     try:
         fd = os.open(folder / LOCK, os.O_CREAT | os.O_EXCL | os.O_WRONLY | os.O_NOFOLLOW, 0o600)

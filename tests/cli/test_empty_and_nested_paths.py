@@ -74,3 +74,20 @@ def test_a_side_output_that_cannot_be_written_stops_the_run_before_any_output(tm
     res = runner.invoke(app, [command, str(SAMPLE), "-o", str(tmp_path / "o.laz"), *extra, *weights, "-q"])
     assert res.exit_code == 2 and "cannot write in folder" in res.stderr, res.output
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command,option,says", [
+    (["ground"], "--keep-classes", "--keep-classes '': empty"),
+    (["segment"], "--keep-classes", "--keep-classes '': empty"),
+    (["filter"], "--method", "--method ''"),
+    (["filter"], "--tmp-dir", "--tmp-dir '': empty"),
+])
+def test_an_empty_option_value_is_refused_not_read_as_none(tmp_path, monkeypatch, command, option, says):
+    """``--keep-classes ""`` made noise ground, ``--method ""`` ran auto, ``--tmp-dir ''`` spilled into the
+    current folder: a script's unset variable must not drop a safeguard or change the method unseen."""
+    from tests.conftest import SAMPLE
+
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, [*command, str(SAMPLE), "-o", "out.laz", option, ""])
+    assert res.exit_code == 2 and says in res.stderr, res.output
+    assert not any(tmp_path.iterdir())

@@ -396,3 +396,19 @@ def test_an_extra_bytes_name_repeating_another_is_one_line(tmp_path, struct, nam
         res = invoke(command[0], "-q", mutant, "-o", tmp_path / "out.laz", *command[1:])
         assert res.exit_code == 2 and "repeats a dimension name" in res.stderr, res.output
         assert len(res.stderr.splitlines()) == 1 and not (tmp_path / "out.laz").exists()
+
+
+@pytest.mark.parametrize("start,where", [(10, "header and VLRs"), (None, "point records")])
+def test_evlrs_that_start_before_the_points_end_are_refused(tmp_path, start, where):
+    """An EVLR offset into the header was accepted and a bogus empty EVLR copied into the output (reviewer)."""
+    import struct
+
+    src = tmp_path / "ev.las"
+    src.write_bytes((shared("io/test1_4.las")).read_bytes())
+    data = bytearray(src.read_bytes())
+    offset = struct.unpack_from("<I", data, 96)[0]
+    struct.pack_into("<QI", data, 235, 10 if start else offset + 30, 1)  # inside the header, or the first point
+    src.write_bytes(bytes(data))
+    res = invoke("translate", src, "-o", tmp_path / "o.las")
+    assert res.exit_code == 2 and f"before the end of the {where}" in one_line(res), res.output
+    assert not (tmp_path / "o.las").exists()

@@ -151,3 +151,13 @@ def test_a_local_cluster_leaves_no_scratch_space(tmp_path, monkeypatch):
     assert r.returncode == 0, r.stderr
     assert len(list((tmp_path / "out").glob("*.laz"))) == 6
     assert sorted(p.name for p in tmp.iterdir()) == []
+
+
+def test_too_many_local_workers_are_refused_before_any_start():
+    """``--scheduler local:999`` started ~145 workers on a 2-core machine, then left them orphaned on SIGTERM."""
+    from fgcloud.errors import OptionError
+    from fgcloud.runner.executor import DaskExecutor
+
+    most = max(8, 4 * (os.cpu_count() or 1))
+    with pytest.raises(OptionError, match=f"at most {most} local worker"):
+        DaskExecutor(f"local:{most + 1}")

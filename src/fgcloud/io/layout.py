@@ -492,6 +492,12 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
     with open(path, "rb") as f:
         block = f.read(offset)
     vlrs, end, warnings = _read_vlrs(block, header_size, offset, n_vlrs, name)
+    if minor >= 4 and n_evlrs:  # EVLRs come after the point data: an offset into the header read it as EVLRs
+        points_end = offset if compressed else offset + count * record_length
+        if start_evlr < points_end:
+            raise InputError(f"{name}: corrupt header: EVLRs start at byte {start_evlr}, before the end of the "
+                             + (f"header and VLRs (byte {offset})" if start_evlr < offset else
+                                f"point records (byte {points_end})"))
     evlrs = _read_evlrs(path, start_evlr, n_evlrs, file_size, name) if minor >= 4 else []
     if compressed:
         _check_laszip(vlrs, point_format, record_length, name)

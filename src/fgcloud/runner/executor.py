@@ -86,6 +86,9 @@ class DaskExecutor:
                 raise OptionError(f"--scheduler {scheduler}: local:N with N worker processes") from None
             if workers < 1:
                 raise OptionError(f"--scheduler {scheduler}: local:N needs N >= 1 worker processes")
+            if workers > (most := max(8, 4 * (os.cpu_count() or 1))):  # local:999 started ~145 workers, then hung
+                raise OptionError(f"--scheduler {scheduler}: at most {most} local worker processes on this machine "
+                                  f"({os.cpu_count()} cores); for more, start a cluster and give its tcp:// address")
             try:
                 self._start_local(workers, LocalCluster, Client)
             except BaseException:  # an error or a stop signal while starting: nothing of the cluster stays

@@ -38,7 +38,9 @@ def filter_config(p: dict):
     # the defaults (classify, auto) follow the options that only the old ones serve, so that a command line
     # written for them keeps its meaning: --rejected implies remove, --density-dim the paper's neighbour counts
     action = p.get("action") or ("remove" if p.get("rejected") else "classify")
-    method = p.get("method") or ("paper" if p.get("density_dim") else "auto")
+    method = p.get("method")
+    if method is None:  # not given ("" is refused by parse_methods, not turned into the default)
+        method = "paper" if p.get("density_dim") else "auto"
     run = FilterRun(action=Action(_v(action)), noise_class=p["noise_class"], rejected=p["rejected"],
                     density_dim=p["density_dim"], jobs=p["jobs"], tile_points=p.get("tile_points", 500_000),
                     force=p.get("force", False), tmp_dir=p.get("tmp_dir"),
