@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import glob
+import itertools
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -30,10 +31,12 @@ def expand_inputs(inputs: Sequence[str]) -> list[str]:
         elif Path(item).is_dir():
             found = sorted(str(p) for p in Path(item).iterdir() if p.is_file() and p.suffix.lower() in _CLOUD_SUFFIXES)
             if not found:
-                deeper = any(p.is_file() and p.suffix.lower() in _CLOUD_SUFFIXES
-                             for sub in Path(item).iterdir() if sub.is_dir() for p in sub.iterdir())
-                hint = (f" (its subfolders have some: subfolders are not searched; give '{Path(item) / '**' / '*.la[sz]'}'"
-                        " in quotes for all of them)") if deeper else ""
+                deeper = sorted({p.suffix for p in itertools.islice(Path(item).rglob("*"), 100_000)
+                                 if p.suffix.lower() in _CLOUD_SUFFIXES and p.is_file()})
+                # the globs that take them all, whatever their case (".LAZ" too), each quoted
+                globs = (["*.la[sz]"] if set(deeper) <= {".las", ".laz"} else [f"*{x}" for x in deeper])
+                hint = (" (its subfolders have some: subfolders are not searched; give "
+                        + " ".join(f"'{Path(item) / '**' / g}'" for g in globs) + " for all of them)") if deeper else ""
                 raise InputError(f"{item}: a folder with no .las, .laz or .ply file{hint}")
             out += found
         elif any(ch in item for ch in "*?[") and not Path(item).exists():
