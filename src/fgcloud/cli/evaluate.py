@@ -68,14 +68,18 @@ def evaluate_cmd(
     dev = resolve_device(device.value)
     with open_clouds(files, crop=crop, skip_outside=len(files) > 1) as clouds:
         # the inputs are checked first: a checkpoint on --backend onnx takes ~20 s to export
-        model, class_map, state = load_network(resolve_weights(weights), dev, backend.value)
+        from fgcloud.models.forest import forest_of
+
+        path = resolve_weights(weights)
+        model, class_map, state = load_network(path, dev, backend.value)
+        forest = forest_of(state, path, tuple(class_map.names), model.cfg.feature_set)
         class_map.for_source(source)  # refuse an unknown source before any work
         if proto:
             protocols.check_classes(proto, class_map.names)
         if crop is not None:
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
-                              device=dev, ground=(state.get("inputs") or {}).get("ground"))
+                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest)
         if res["points"]:
             warn(clouds, "evaluate")
     if res["points"] == 0:

@@ -39,12 +39,14 @@ def scores(cm: np.ndarray, names: tuple[str, ...] | list[str]) -> dict:
 
 
 def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground: dict | None = None,
-                    tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1) -> dict:
+                    tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1,
+                    forest=None) -> dict:
     """Scores of ``model`` on labelled ``clouds`` (each file on its own): pooled over all files, and
     per file (``files``: each file's scores over the classes it has).
 
     ``sources`` names each file's class codes (``fgcloud.classes.SOURCE_CODES``; default asprs);
-    ``ground`` the model's SMRF parameters (feature sets with the height above the DTM).
+    ``ground`` the model's SMRF parameters (feature sets with the height above the DTM); ``forest`` the
+    checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does.
     """
     from fgcloud.inference.predict import Predictor, predict_tiles
     from fgcloud.tiling.tiled import TiledCloud
@@ -52,7 +54,7 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
 
     n = len(class_map.names)
     cm = np.zeros((n, n), dtype=np.int64)
-    predictor = Predictor(model, class_map, device, ground=dict(ground or {}))
+    predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest)
     files = []
     for i, cloud in enumerate(clouds):
         source = sources[i] if sources else "asprs"

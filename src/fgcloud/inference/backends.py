@@ -272,6 +272,11 @@ def load_network(weights: str, device: str, backend: str = "auto", threads: int 
         meta = metadata(model, state, Path(weights).name, sha256(weights))
         data = export_onnx_bytes(model, meta)
         meta["export_s"] = time.perf_counter() - t
+    if not is_onnx(weights):  # the checkpoint's forest (models.forest) runs beside the exported network
+        from fgcloud.models.weights import read_checkpoint
+
+        forest = read_checkpoint(weights).get("forest")
+        meta = {**meta, **({"forest": forest} if forest is not None else {})}
     network = OnnxNetwork(onnx_session(data, device, threads, str(weights)), meta, str(weights))
     try:
         class_map = ClassMap.from_dict(meta["class_map"])

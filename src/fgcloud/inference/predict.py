@@ -56,6 +56,9 @@ class Predictor:
     ground: dict = field(default_factory=dict)
     #: the input file(s) the tiles come from, for error messages (set by ``attach``)
     source: str = "the input"
+    #: the checkpoint's forest (``models.forest.Forest``): each point's probabilities are then the mean of the
+    #: network's and the forest's (the forest's share ``forest.weight``), None for the network alone
+    forest: object | None = None
 
     def attach(self, tiled, progress=None) -> float:
         """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
@@ -95,7 +98,19 @@ class Predictor:
         prepared = prepare(block, cfg.stages, cfg.k, cfg.ratio, seed=self.seed, feature_set=cfg.feature_set,
                            scale=self.intensity_scale, hag=hag)
         self.timings["prepare"] += time.perf_counter() - t
+        if self.forest is not None:  # here, in the preparing thread: beside the network's run of the tile before
+            t = time.perf_counter()
+            prepared.forest_probs = self.forest.predict_proba(prepared.features[: len(core)])
+            self.timings["forest"] = self.timings.get("forest", 0.0) + time.perf_counter() - t
         return prepared, len(core)
+
+    def _blend(self, probs: np.ndarray, prepared: Prepared) -> np.ndarray:
+        """The network's probabilities, averaged with the forest's when there is one."""
+        fp = getattr(prepared, "forest_probs", None)
+        if fp is None or self.forest is None:
+            return probs
+        w = np.float32(self.forest.weight)
+        return (np.float32(1.0) - w) * probs + w * fp[: len(probs)]
 
     def run(self, prepared: Prepared, n_core: int) -> np.ndarray:
         """Class probabilities of the first ``n_core`` points. (n_core, C) float32."""
@@ -109,12 +124,12 @@ class Predictor:
         if self.backend == "onnx":
             probs = _softmax(self.model.logits(prepared)[:n_core])
             self.timings["network"] += time.perf_counter() - t
-            return probs
+            return self._blend(probs, prepared)
         batch = to_tensors(prepared, self.device)
         with torch.inference_mode():
             probs = torch.softmax(self._checked(self._logits(batch))[:n_core].float(), dim=1).cpu().numpy()
         self.timings["network"] += time.perf_counter() - t
-        return probs
+        return self._blend(probs, prepared)
 
     def _logits(self, batch: dict):
         """The fused logits of a forward pass, under ``autocast`` when set (float16 on CUDA).
@@ -164,7 +179,7 @@ class Predictor:
             starts = merged.tile_offsets[0]
             for j, i in enumerate(live):
                 rows = logits[int(starts[j]) : int(starts[j]) + items[i][1]]
-                out[i] = torch.softmax(rows.float(), dim=1).cpu().numpy()
+                out[i] = self._blend(torch.softmax(rows.float(), dim=1).cpu().numpy(), items[i][0])
         self.timings["network"] += time.perf_counter() - t
         return out
 

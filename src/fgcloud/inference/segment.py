@@ -195,7 +195,11 @@ def load_predictor(run: SegmentRun):
         raise OptionError("--compile on applies to the torch backend; onnxruntime optimises its graph itself")
     batch = run.batch_points if run.batch_points >= 0 else default_batch_points(device)
     inputs = state.get("inputs") or {}
-    predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {})
+    from fgcloud.models.forest import forest_of
+
+    forest = forest_of(state, weights, tuple(class_map.names), model.cfg.feature_set)
+    predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {},
+                          forest=forest)
     return predictor, weights, device, inputs.get("domain") or {}
 
 
@@ -291,7 +295,7 @@ class SegmentStage(Stage):
             if run.probabilities else []
         self.code = cols.add("segment_code", np.uint8)
         t = time.perf_counter()
-        predictor.timings.update(prepare=0.0, network=0.0, autocast_fallbacks=0)
+        predictor.timings.update(prepare=0.0, network=0.0, forest=0.0, autocast_fallbacks=0)
         progress = ctx.progress
         for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
                                           on_tile=(lambda tile: progress("network", tile.n_core)) if progress else None):
@@ -302,6 +306,8 @@ class SegmentStage(Stage):
         self.timings["segment"] = time.perf_counter() - t
         self.timings["prepare"] = predictor.timings["prepare"]
         self.timings["network"] = predictor.timings["network"]
+        if predictor.forest is not None:
+            self.timings["forest"] = predictor.timings.get("forest", 0.0)
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
         from fgcloud.inference.plausibility import Tally
 

@@ -232,6 +232,8 @@ class Prepared:
     #: point's own tile radius; the network then keeps GSS and attention within a tile
     tile_offsets: list[np.ndarray] | None = None
     radius_points: list[np.ndarray] | None = None
+    #: the checkpoint forest's class probabilities of the tile's core points (``Predictor.prepare_tile``)
+    forest_probs: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:

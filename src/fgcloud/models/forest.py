@@ -1,0 +1,212 @@
+"""A random forest on the network's own inputs, shipped inside a checkpoint beside the network.
+
+``segment`` labels each point from the mean of the network's softmax and the forest's class
+probabilities (``Forest.weight`` the forest's share), when the checkpoint holds a forest
+(docs/model-selection.md: the leave-one-country-out folds where the forest alone beat the network).
+The forest reads the features ``models.inputs.prepare`` computes for the network (feature set v3), so a
+tile costs it no neighbour search: only the traversal below.
+
+Stored as plain arrays in the checkpoint's ``"forest"`` table (``torch.load(weights_only=True)``: no
+pickle, no scikit-learn at run time), nodes in depth-first order so that a split's left child is the
+next node:
+
+- ``feature`` (nodes,) int8: the feature a node splits on, -1 at a leaf;
+- ``threshold`` (nodes,) float32: go left when ``x <= threshold`` (scikit-learn's float64 threshold
+  rounded down to float32: the same decision for every float32 input);
+- ``right`` (nodes,) int32: a split's right child; at a leaf, its row of ``leaf_value``;
+- ``leaf_value`` (leaves, classes) uint8: each leaf's class probabilities x 255;
+- ``roots`` (trees,) int64: each tree's first node.
+
+A file is checked before use (``Forest.from_state``): every child lies after its parent inside its own
+tree, every feature and leaf row in range, so a hostile file cannot index out of bounds or loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from fgcloud.errors import InputError
+
+FORMAT = "fgcloud-forest-1"
+
+
+@dataclass(frozen=True)
+class Forest:
+    feature: np.ndarray
+    threshold: np.ndarray
+    right: np.ndarray
+    leaf_value: np.ndarray
+    roots: np.ndarray
+    classes: tuple[str, ...]
+    feature_set: str
+    n_features: int
+    #: the forest's share of each point's probabilities (the network's is 1 - weight)
+    weight: float = 0.5
+    #: what it was fitted on and with (plain data, for the card and the report)
+    meta: dict | None = None
+
+    @property
+    def n_trees(self) -> int:
+        return len(self.roots)
+
+    def predict_proba(self, features: np.ndarray) -> np.ndarray:
+        """(n, classes) float32 class probabilities of (n, n_features) float32 features."""
+        x = np.ascontiguousarray(features, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.n_features:
+            raise ValueError(f"the forest takes {self.n_features} features a point, got an array of shape {x.shape}")
+        if len(x) == 0:
+            return np.zeros((0, len(self.classes)), np.float32)
+        return _predict(x, self.feature, self.threshold, self.right, self.leaf_value, self.roots)
+
+    def to_state(self) -> dict:
+        """The checkpoint's ``"forest"`` table: tensors and plain data only."""
+        import torch
+
+        return {"format": FORMAT, "feature": torch.from_numpy(self.feature), "threshold": torch.from_numpy(self.threshold),
+                "right": torch.from_numpy(self.right), "leaf_value": torch.from_numpy(self.leaf_value),
+                "roots": torch.from_numpy(self.roots), "classes": list(self.classes), "feature_set": self.feature_set,
+                "n_features": int(self.n_features), "weight": float(self.weight), "meta": dict(self.meta or {})}
+
+    @classmethod
+    def from_state(cls, table, source: str = "the weights file") -> Forest:
+        """The forest of a checkpoint's ``"forest"`` table, checked; a one-line ``InputError`` otherwise."""
+
+        def bad(why: str) -> InputError:
+            return InputError(f"{source}: the checkpoint's forest is not valid ({why})")
+
+        if not isinstance(table, dict) or table.get("format") != FORMAT:
+            raise bad(f"format {table.get('format') if isinstance(table, dict) else type(table).__name__!r}, "
+                      f"expected {FORMAT!r}")
+        arrays = {}
+        for key, dtype in (("feature", np.int8), ("threshold", np.float32), ("right", np.int32),
+                           ("leaf_value", np.uint8), ("roots", np.int64)):
+            value = table.get(key)
+            if not hasattr(value, "numpy"):
+                raise bad(f"no {key!r} tensor")
+            arrays[key] = np.ascontiguousarray(value.numpy())
+            if arrays[key].dtype != dtype:
+                raise bad(f"{key!r} is {arrays[key].dtype}, expected {np.dtype(dtype)}")
+        try:
+            classes = tuple(str(c) for c in table["classes"])
+            n_features = int(table["n_features"])
+            weight = float(table.get("weight", 0.5))
+            feature_set = str(table["feature_set"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise bad(f"{type(exc).__name__}: {exc}") from None
+        if not 0.0 <= weight <= 1.0:
+            raise bad(f"weight {weight} outside 0..1")
+        forest = cls(arrays["feature"], arrays["threshold"], arrays["right"], arrays["leaf_value"], arrays["roots"],
+                     classes, feature_set, n_features, weight, dict(table.get("meta") or {}))
+        why = forest.problem()
+        if why:
+            raise bad(why)
+        return forest
+
+    def problem(self) -> str | None:
+        """Why these arrays cannot be traversed safely, or None."""
+        f, r, roots = self.feature, self.right, self.roots
+        n = len(f)
+        if f.ndim != 1 or self.threshold.shape != (n,) or r.shape != (n,):
+            return "node arrays of different lengths"
+        if self.leaf_value.ndim != 2 or self.leaf_value.shape[1] != len(self.classes) or not self.classes:
+            return "leaf values do not match the classes"
+        if n == 0 or roots.ndim != 1 or len(roots) == 0 or roots[0] != 0 or (np.diff(roots) <= 0).any() or roots[-1] >= n:
+            return "tree roots out of order"
+        if self.n_features < 1 or (f >= self.n_features).any() or (f < -1).any():
+            return "a split on a feature out of range"
+        tree_end = np.append(roots[1:], n)[np.searchsorted(roots, np.arange(n), side="right") - 1]
+        split = f >= 0
+        node = np.flatnonzero(split)
+        # children come after their parent and inside its tree: every path ends at a leaf
+        if (node + 1 >= tree_end[node]).any() or (r[node] <= node).any() or (r[node] >= tree_end[node]).any():
+            return "a child outside its tree or before its parent"
+        leaf = ~split
+        if (r[leaf] < 0).any() or (r[leaf] >= len(self.leaf_value)).any():
+            return "a leaf row out of range"
+        if not np.isfinite(self.threshold[split]).all():
+            return "a threshold that is not finite"
+        return None
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _predict(x, feature, threshold, right, leaf_value, roots):  # pragma: no cover - compiled
+    n = x.shape[0]
+    c = leaf_value.shape[1]
+    trees = roots.shape[0]
+    out = np.zeros((n, c), np.float32)
+    scale = np.float32(1.0 / (255.0 * trees))
+    for i in prange(n):
+        acc = np.zeros(c, np.int32)
+        for t in range(trees):
+            node = roots[t]
+            while feature[node] >= 0:
+                if x[i, feature[node]] <= threshold[node]:
+                    node += 1
+                else:
+                    node = right[node]
+            row = right[node]
+            for j in range(c):
+                acc[j] += leaf_value[row, j]
+        for j in range(c):
+            out[i, j] = acc[j] * scale
+    return out
+
+
+def from_sklearn(rf, classes: tuple[str, ...], feature_set: str, weight: float = 0.5, meta: dict | None = None) -> Forest:
+    """The arrays of a fitted ``sklearn.ensemble.RandomForestClassifier`` (its classes are model class
+    indices 0..C-1; a class no training point had gets probability 0)."""
+    feats, thrs, rights, leaves, roots = [], [], [], [], []
+    offset = leaf_offset = 0
+    n_classes = len(classes)
+    for est in rf.estimators_:
+        t = est.tree_
+        left, right = t.children_left, t.children_right
+        split = left >= 0
+        if (left[split] != np.flatnonzero(split) + 1).any():
+            raise ValueError("a tree whose left children do not follow their parent (not depth-first)")
+        value = t.value[:, 0, :]
+        value = value / np.maximum(value.sum(axis=1, keepdims=True), 1e-12)
+        probs = np.zeros((t.node_count, n_classes))
+        probs[:, np.asarray(rf.classes_, dtype=np.int64)] = value
+        leaf_rows = np.cumsum(~split) - 1 + leaf_offset
+        feats.append(np.where(split, t.feature, -1).astype(np.int8))
+        # the largest float32 <= the float64 threshold: x32 <= it exactly when x32 <= the threshold
+        thr = t.threshold.astype(np.float32)
+        thr = np.where(thr.astype(np.float64) > t.threshold, np.nextafter(thr, np.float32(-np.inf)), thr)
+        thrs.append(np.where(split, thr, 0).astype(np.float32))
+        rights.append(np.where(split, right + offset, leaf_rows).astype(np.int32))
+        leaves.append(np.round(probs[~split] * 255).astype(np.uint8))
+        roots.append(offset)
+        offset += t.node_count
+        leaf_offset += int((~split).sum())
+    forest = Forest(np.concatenate(feats), np.concatenate(thrs), np.concatenate(rights), np.concatenate(leaves),
+                    np.asarray(roots, np.int64), tuple(classes), feature_set, int(rf.n_features_in_), weight, meta)
+    why = forest.problem()
+    if why:
+        raise ValueError(f"internal error: the converted forest is not valid ({why})")
+    return forest
+
+
+def forest_of(state: dict, source: str, classes: tuple[str, ...] | None = None,
+              feature_set: str | None = None) -> Forest | None:
+    """The checked forest of a checkpoint's state (None when it has none): its classes and feature set must be
+    the network's (``classes``, ``feature_set``) and its features as many as the feature set has."""
+    from fgcloud.models.inputs import FEATURE_SETS
+
+    table = state.get("forest")
+    if table is None:
+        return None
+    forest = Forest.from_state(table, source)
+    if classes is not None and tuple(classes) != forest.classes:
+        raise InputError(f"{source}: the checkpoint's forest has classes {', '.join(forest.classes)}, its network "
+                         f"{', '.join(classes)}")
+    if feature_set is not None and forest.feature_set != feature_set:
+        raise InputError(f"{source}: the checkpoint's forest reads feature set {forest.feature_set}, its network "
+                         f"{feature_set}")
+    if forest.n_features != len(FEATURE_SETS.get(forest.feature_set, ())):
+        raise InputError(f"{source}: the checkpoint's forest takes {forest.n_features} features, feature set "
+                         f"{forest.feature_set} has {len(FEATURE_SETS.get(forest.feature_set, ()))}")
+    return forest

@@ -1,0 +1,96 @@
+"""Fitting the forest that ships inside a checkpoint beside the network (``fgcloud.models.forest``).
+
+The forest reads what the network reads: ``models.inputs.prepare``'s features of each training file
+(the checkpoint's feature set, k and DTM settings), drawn evenly from the files, labels as the
+network's training reads them (``load_labelled``). scikit-learn fits it (the ``train`` extra); the
+fitted trees are stored as arrays, and inference needs no scikit-learn.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from fgcloud.classes import ClassMap
+from fgcloud.errors import OptionError
+
+#: the forest of docs/model-selection.md (session 15's rule, written before its runs)
+PARAMS = {"n_estimators": 64, "max_depth": 18, "min_samples_leaf": 10, "max_features": "sqrt", "random_state": 0}
+POINTS = 300_000
+WEIGHT = 0.5
+
+
+def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground: dict | None,
+                  ambiguous_ground_hag: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(features (n, F) float32, labels (n,)) of a labelled file: the inputs ``prepare`` gives the network
+    for the whole file as one tile."""
+    from fgcloud.models.inputs import intensity_scale, prepare
+    from fgcloud.training.data import load_labelled
+
+    c = load_labelled(path, class_map, source=source, feature_set=model_cfg.feature_set, ground=ground,
+                      ambiguous_ground_hag=ambiguous_ground_hag)
+    if len(c.block) == 0:
+        return np.zeros((0, model_cfg.in_features), np.float32), np.zeros(0, np.int64)
+    scale = intensity_scale(histogram=np.bincount(c.block["intensity"].astype(np.int64), minlength=65536))
+    prepared = prepare(c.block, 1, model_cfg.k, model_cfg.ratio, feature_set=model_cfg.feature_set, scale=scale,
+                       hag=c.hag)
+    return prepared.features, np.asarray(c.labels, np.int64)
+
+
+def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str, ...], feature_set: str,
+               points: int = POINTS, seed: int = 0, params: dict | None = None, weight: float = WEIGHT,
+               meta: dict | None = None):
+    """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair."""
+    try:
+        from sklearn.ensemble import RandomForestClassifier
+    except ImportError:
+        raise OptionError("fitting a forest needs scikit-learn: pip install 'fgcloud[train]'") from None
+    from fgcloud.models.forest import from_sklearn
+
+    rng = np.random.default_rng(seed)
+    xs, ys = [], []
+    for features, labels in samples:
+        ok = np.flatnonzero(labels >= 0)
+        take = rng.choice(ok, min(len(ok), points // max(len(samples), 1)), replace=False)
+        xs.append(features[take])
+        ys.append(labels[take])
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    if len(y) == 0:
+        raise OptionError("no labelled point to fit the forest on")
+    rf = RandomForestClassifier(**{**PARAMS, **(params or {})}, n_jobs=-1).fit(x, y)
+    info = {"params": {**PARAMS, **(params or {})}, "points": int(len(y)), "seed": seed, **(meta or {})}
+    return from_sklearn(rf, classes, feature_set, weight, info)
+
+
+def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callable[[str], None] | None = None) -> dict:
+    """Fit the forest on ``cfg``'s training files with the network of ``weights`` and write the checkpoint
+    (the same network, the forest in its ``"forest"`` table) to ``out``, atomically. Returns a summary."""
+    import torch  # noqa: F401 - the checkpoint's tensors
+
+    from fgcloud.io.writer import check_target
+    from fgcloud.models.weights import load_model, save_checkpoint
+
+    check_target(str(out), [], force, what="-o")
+    model, class_map, state = load_model(weights)
+    inputs = state.get("inputs") or {}
+    ground = inputs.get("ground") or cfg.ground
+    t0 = time.perf_counter()
+    samples = []
+    for path in cfg.train:
+        samples.append(file_features(path, cfg.source(path), class_map, model.cfg, ground, cfg.ambiguous_ground_hag))
+        if log:
+            log(f"forest features: {Path(path).name} ({len(samples[-1][1]):,} points)")
+    forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set,
+                        meta={"trained_on": [str(Path(p).name) for p in cfg.train], "network": Path(weights).name})
+    seconds = time.perf_counter() - t0
+    meta = {k: v for k, v in state.items() if k not in ("format", "model", "config", "class_map", "optimizer", "forest")
+            and not k.startswith("_")}
+    save_checkpoint(out, model, class_map, meta, extra={"forest": forest.to_state()})
+    summary = {"file": str(out), "trees": forest.n_trees, "nodes": int(len(forest.feature)), "seconds": round(seconds, 1),
+               "points": forest.meta["points"]}
+    if log:
+        log(f"forest: {forest.n_trees} trees, {summary['nodes']:,} nodes, {seconds:.0f} s -> {out}")
+    return summary

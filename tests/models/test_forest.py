@@ -1,0 +1,158 @@
+"""The forest shipped beside the network (models.forest): the same probabilities as scikit-learn's on real
+features, stored without pickle, refused when hostile, and blended into segment's labels as documented."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from fgcloud.classes import DEFAULT_CLASS_MAP
+from fgcloud.cli.main import app
+from fgcloud.errors import InputError
+from fgcloud.models.forest import Forest, forest_of, from_sklearn
+from fgcloud.models.weights import load_model, read_checkpoint, save_checkpoint
+from fgcloud.training.forest import file_features, fit_forest
+from tests.conftest import SAMPLE
+
+pytest.importorskip("sklearn")
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sample_features(tiny_weights):
+    model, cmap, _ = load_model(tiny_weights)
+    return file_features(str(SAMPLE), "ign", cmap, model.cfg, {})
+
+
+def small_forest(sample_features, weight=0.5, trees=6):
+    x, y = sample_features
+    return fit_forest([(x, y)], tuple(DEFAULT_CLASS_MAP.names), "v2", points=20_000, params={"n_estimators": trees},
+                      weight=weight)
+
+
+def test_arrays_give_scikit_learns_probabilities_on_real_features(sample_features):
+    from sklearn.ensemble import RandomForestClassifier
+
+    x, y = sample_features
+    ok = y >= 0
+    rf = RandomForestClassifier(n_estimators=6, max_depth=18, min_samples_leaf=10, random_state=0)
+    rf.fit(x[ok][::3], y[ok][::3])
+    forest = from_sklearn(rf, tuple(DEFAULT_CLASS_MAP.names), "v2")
+    ours = forest.predict_proba(x)
+    theirs = np.zeros_like(ours)
+    theirs[:, rf.classes_] = rf.predict_proba(x)
+    assert ours.shape == (len(x), 5) and len(x) > 50_000
+    assert np.abs(ours - theirs).max() <= 0.5 / 255 + 1e-6  # leaf values are stored as bytes
+    assert (ours.argmax(1) == theirs.argmax(1)).mean() > 0.999
+
+
+def test_a_checkpoint_keeps_its_forest_as_plain_tensors(tmp_path, tiny_weights, sample_features):
+    forest = small_forest(sample_features)
+    model, cmap, state = load_model(tiny_weights)
+    out = tmp_path / "with-forest.pt"
+    save_checkpoint(out, model, cmap, {}, extra={"forest": forest.to_state()})
+    back = forest_of(read_checkpoint(out), str(out), tuple(cmap.names), model.cfg.feature_set)  # weights_only load
+    x = sample_features[0][:5000]
+    assert back.n_trees == 6 and back.weight == 0.5
+    assert np.array_equal(back.predict_proba(x), forest.predict_proba(x))
+    assert forest_of(state, str(tiny_weights)) is None  # a network alone has none
+
+
+def hostile(forest: Forest, change: str) -> dict:
+    table = forest.to_state()
+    split = int(np.flatnonzero(forest.feature >= 0)[0])
+    leaf = int(np.flatnonzero(forest.feature < 0)[0])
+    if change == "loop":
+        table["right"] = table["right"].clone()
+        table["right"][split] = split  # a node that is its own child
+    elif change == "outside its tree":
+        table["right"] = table["right"].clone()
+        table["right"][split] = len(forest.feature) + 10
+    elif change == "feature":
+        table["feature"] = table["feature"].clone()
+        table["feature"][split] = 99
+    elif change == "leaf row":
+        table["right"] = table["right"].clone()
+        table["right"][leaf] = 10**6
+    elif change == "dtype":
+        table["threshold"] = table["threshold"].double()
+    elif change == "weight":
+        table["weight"] = 2.0
+    elif change == "format":
+        table["format"] = "sklearn-pickle"
+    return table
+
+
+@pytest.mark.parametrize("change", ["loop", "outside its tree", "feature", "leaf row", "dtype", "weight", "format"])
+def test_a_hostile_forest_is_refused_in_one_line(tmp_path, tiny_weights, sample_features, change):
+    forest = small_forest(sample_features)
+    model, cmap, _ = load_model(tiny_weights)
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, model, cmap, {}, extra={"forest": hostile(forest, change)})
+    with pytest.raises(InputError, match="forest is not valid"):
+        forest_of(read_checkpoint(bad), str(bad))
+    out = tmp_path / "out.laz"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(bad)])
+    assert res.exit_code != 0 and not out.exists(), res.output
+    assert "forest is not valid" in res.stderr and "Traceback" not in res.output
+
+
+def test_a_forest_for_other_classes_is_refused(tmp_path, tiny_weights, sample_features):
+    x, y = sample_features
+    forest = fit_forest([(x, np.minimum(y, 3))], ("a", "b", "c", "d"), "v2", points=5000, params={"n_estimators": 2})
+    model, cmap, _ = load_model(tiny_weights)
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, model, cmap, {}, extra={"forest": forest.to_state()})
+    with pytest.raises(InputError, match="forest has classes a, b, c, d"):
+        forest_of(read_checkpoint(bad), str(bad), tuple(cmap.names), model.cfg.feature_set)
+
+
+def classes_of(path: Path) -> np.ndarray:
+    return np.asarray(laspy.read(path).classification)
+
+
+def test_segment_blends_the_network_and_the_forest(tmp_path, tiny_weights, sample_features):
+    """Weight 0 writes the network's labels byte for byte, weight 1 the forest's, 0.5 their mean's argmax."""
+    model, cmap, _ = load_model(tiny_weights)
+    outs = {}
+    for name, weight in (("net", None), ("w0", 0.0), ("w1", 1.0), ("w05", 0.5)):
+        weights = tiny_weights
+        if weight is not None:
+            weights = tmp_path / f"{name}.pt"
+            save_checkpoint(weights, model, cmap, {}, extra={"forest": small_forest(sample_features, weight).to_state()})
+        outs[name] = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(outs[name]), "--weights", str(weights),
+                                  "--keep-classes", "none", "--no-split-vegetation", "--report", str(tmp_path / f"{name}.json")])
+        assert res.exit_code in (0, 3), res.output
+    assert np.array_equal(classes_of(outs["net"]), classes_of(outs["w0"]))
+    forest_codes = DEFAULT_CLASS_MAP.to_asprs(small_forest(sample_features).predict_proba(sample_features[0]).argmax(1))
+    assert (classes_of(outs["w1"]) == forest_codes).mean() > 0.995  # features of one whole-file tile, as here
+    w05 = classes_of(outs["w05"])
+    assert not np.array_equal(w05, classes_of(outs["net"])) and not np.array_equal(w05, classes_of(outs["w1"]))
+    import json
+
+    timings = json.loads((tmp_path / "w05.json").read_text())
+    assert "forest" in json.dumps(timings)
+
+
+def test_train_fits_a_forest_beside_a_network(tmp_path, tiny_weights):
+    config = tmp_path / "c.toml"
+    config.write_text(f'[data]\ntrain = [{{ path = "{SAMPLE}", source = "ign" }}]\n[model]\nname = "fgnet-v0"\n'
+                      '[train]\nepochs = 1\nout_dir = "run"\n')
+    out = tmp_path / "with-forest.pt"
+    res = runner.invoke(app, ["train", "--config", str(config), "--forest", str(tiny_weights), "-o", str(out)])
+    assert res.exit_code == 0, (res.output, res.exception)
+    state = read_checkpoint(out)
+    forest = forest_of(state, str(out), tuple(DEFAULT_CLASS_MAP.names), "v2")
+    assert forest.n_trees == 64 and forest.meta["points"] > 50_000
+    assert all(torch.equal(a, b) for a, b in zip(state["model"].values(), read_checkpoint(tiny_weights)["model"].values(),
+                                                  strict=True))
+    again = runner.invoke(app, ["train", "--config", str(config), "--forest", str(tiny_weights), "-o", str(out)])
+    assert again.exit_code != 0 and "exists" in again.stderr  # never overwritten without --force
+    alone = runner.invoke(app, ["train", "--config", str(config), "-o", str(out)])
+    assert alone.exit_code == 2 and "go together" in alone.stderr
