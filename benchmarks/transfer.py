@@ -50,6 +50,7 @@ from fgcloud.classes import ClassMap  # noqa: E402
 from fgcloud.evaluation.metrics import confusion, evaluate_clouds, scores  # noqa: E402
 from fgcloud.io import open_cloud  # noqa: E402
 from fgcloud.models.pretrained import PRETRAINED, resolve_weights  # noqa: E402
+from fgcloud.models.forest import forest_of  # noqa: E402
 from fgcloud.models.weights import load_model  # noqa: E402
 from fgcloud.training.trainer import load_config, load_labelled  # noqa: E402
 
@@ -146,6 +147,7 @@ class Candidate:
         else:
             self.model, self.cmap, state = load_model(resolve_weights(name))
             self.ground = (state.get("inputs") or {}).get("ground")
+            self.forest = forest_of(state, name, tuple(self.cmap.names), self.model.cfg.feature_set)
             self.trained = {str(Path(d["file"]).resolve()) for d in state["training_data"]}
             self.trained |= {str(Path(p).resolve()) for p in state.get("train_config", {}).get("train", [])}
 
@@ -154,7 +156,8 @@ class Candidate:
             c = load_labelled(str(path), self.cmap, source=source, feature_set=self.fs, ground=self.cfg.ground)
             pred = self.rf.predict(geometric_features(c.block, feature_set=self.fs, hag=c.hag))
             return confusion(c.labels, pred, len(self.cmap.names))
-        res = evaluate_clouds(self.model, self.cmap, [open_cloud(str(path))], sources=[source], ground=self.ground)
+        res = evaluate_clouds(self.model, self.cmap, [open_cloud(str(path))], sources=[source], ground=self.ground,
+                              forest=self.forest)
         return np.asarray(res["files"][0]["confusion"])
 
 

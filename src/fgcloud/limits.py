@@ -80,6 +80,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "segment": {
         "threads": Range(0, 1024),
         "min_confidence": Range(0, 1),
+        "forest_weight": Range(0, 1),
         "halo": Range(0, 1000, unit="metres"),
         "workers": Range(0, 256),
         "prefetch": Range(0, 256, unit="tiles"),

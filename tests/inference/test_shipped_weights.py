@@ -11,6 +11,7 @@ import pytest
 from fgcloud.evaluation.metrics import evaluate_clouds
 from fgcloud.inference.segment import DEFAULT_WEIGHTS, SegmentRun, run_segment
 from fgcloud.io import open_cloud
+from fgcloud.models.forest import forest_of
 from fgcloud.models.weights import load_model
 from tests.conftest import SAMPLE, shared
 
@@ -75,7 +76,8 @@ def test_validation_tile_scores():
     path = shared("als/ign/tiles_770500_6277500/test_data_77060_627755_LA93_IGN69.laz")
     for weights, floor in ((DEFAULT_WEIGHTS, 0.86), (resolve_weights("fgnet-v0-ign-dtm"), 0.91)):
         model, cmap, state = load_model(weights)
-        res = evaluate_clouds(model, cmap, [open_cloud(path)], ground=state["inputs"]["ground"])
+        res = evaluate_clouds(model, cmap, [open_cloud(path)], ground=state["inputs"]["ground"],
+                              forest=forest_of(state, str(weights)))
         assert res["oa"] > 0.9 and res["per_class"]["ground"]["iou"] > 0.9 and res["miou"] > floor, (weights, res)
 
 

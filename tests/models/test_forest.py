@@ -156,3 +156,34 @@ def test_train_fits_a_forest_beside_a_network(tmp_path, tiny_weights):
     assert again.exit_code != 0 and "exists" in again.stderr  # never overwritten without --force
     alone = runner.invoke(app, ["train", "--config", str(config), "-o", str(out)])
     assert alone.exit_code == 2 and "go together" in alone.stderr
+
+
+def test_forest_weight_overrides_the_checkpoints_share(tmp_path, tiny_weights, sample_features):
+    """--forest-weight 0 is the network alone, byte for byte; 1 the forest alone, without running the network;
+    a checkpoint without a forest refuses a share above 0."""
+    import json
+
+    model, cmap, _ = load_model(tiny_weights)
+    both = tmp_path / "both.pt"
+    save_checkpoint(both, model, cmap, {}, extra={"forest": small_forest(sample_features).to_state()})
+    runs = {}
+    for name, weights, extra in (("net", tiny_weights, []), ("w0", both, ["--forest-weight", "0"]),
+                                 ("w1", both, ["--forest-weight", "1"]), ("fw1", tmp_path / "fw1.pt", [])):
+        if name == "fw1":
+            save_checkpoint(weights, model, cmap, {}, extra={"forest": small_forest(sample_features, 1.0).to_state()})
+        out = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(weights), "--keep-classes",
+                                  "none", "--report", str(tmp_path / f"{name}.json"), *extra])
+        assert res.exit_code in (0, 3), res.output
+        runs[name] = (classes_of(out), json.loads((tmp_path / f"{name}.json").read_text()))
+    assert np.array_equal(runs["net"][0], runs["w0"][0])
+    assert np.array_equal(runs["w1"][0], runs["fw1"][0])
+    assert "forest" not in runs["w0"][1]["timings_s"] and runs["w0"][1]["forest"] is None
+    assert runs["w1"][1]["timings_s"]["network"] == 0.0
+    assert runs["w1"][1]["forest"] == {"trees": 6, "weight": 1.0, "network_run": False}
+    out = tmp_path / "refused.laz"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(tiny_weights),
+                              "--forest-weight", "0.5"])
+    assert res.exit_code == 2 and "holds no forest" in res.stderr and not out.exists()
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--forest-weight", "1.5"])
+    assert res.exit_code == 2 and "--forest-weight" in res.stderr and not out.exists()

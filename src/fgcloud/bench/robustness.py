@@ -63,8 +63,10 @@ def score_cell(loaded, las, source: str, perturbation: str | None, *, seed: int 
     ``perturbation`` records it (None: clean), with the file's ``source`` class codes."""
     from fgcloud.evaluation.metrics import evaluate_clouds
     from fgcloud.io import open_cloud
+    from fgcloud.models.forest import forest_of
 
     model, cmap, state = loaded
+    forest = forest_of(state, "the weights", tuple(cmap.names), model.cfg.feature_set)  # as segment runs it
     p = perturb(las, perturbation, seed) if perturbation else None
     with tempfile.TemporaryDirectory(prefix="fgcloud-robust-") as tmp:
         path = Path(tmp) / f"{perturbation or 'clean'}.las"
@@ -73,7 +75,7 @@ def score_cell(loaded, las, source: str, perturbation: str | None, *, seed: int 
         else:
             write_scored(p, path, cmap, source)
         res = evaluate_clouds(model, cmap, [open_cloud(path)], sources=[source],
-                              ground=(state.get("inputs") or {}).get("ground"), device=device)
+                              ground=(state.get("inputs") or {}).get("ground"), device=device, forest=forest)
     f = res["files"][0]
     cell = {"perturbation": perturbation or "clean", "miou": f["miou"], **shares(f), "points": f["points"],
             "per_class_iou": {k: v["iou"] for k, v in f["per_class"].items() if v["iou"] is not None}}

@@ -32,6 +32,9 @@ def segment_cmd(
     write: Annotated[WriteMode, typer.Option("--write", help="Overwrite classification, or add a pred_class extra dimension.")] = WriteMode.classification,
     probabilities: Annotated[bool, typer.Option("--probabilities", help="Add confidence and per-class probability extra dimensions.")] = False,
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Only overwrite where the model's confidence is at least this.")] = 0.0,
+    forest_weight: Annotated[Optional[float], typer.Option("--forest-weight", help="The share of the checkpoint's "
+                             "forest in each point's probabilities (default: the checkpoint's, 0.5 for the shipped "
+                             "default; 0: the network alone; 1: the forest alone, the network not run).")] = None,
     keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched (the "
                                               "network has no noise class); 'none' relabels every point.")] = "7,18",
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,

@@ -104,6 +104,11 @@ class Predictor:
             self.timings["forest"] = self.timings.get("forest", 0.0) + time.perf_counter() - t
         return prepared, len(core)
 
+    @property
+    def forest_alone(self) -> bool:
+        """The forest's weight is 1: the network's probabilities would count for nothing, so it is not run."""
+        return self.forest is not None and self.forest.weight >= 1.0
+
     def _blend(self, probs: np.ndarray, prepared: Prepared) -> np.ndarray:
         """The network's probabilities, averaged with the forest's when there is one."""
         fp = getattr(prepared, "forest_probs", None)
@@ -120,6 +125,8 @@ class Predictor:
 
         if prepared.n_points == 0:
             return np.zeros((0, self.model.cfg.num_classes), dtype=np.float32)
+        if self.forest_alone:
+            return self._blend(np.zeros((n_core, self.model.cfg.num_classes), np.float32), prepared)
         t = time.perf_counter()
         if self.backend == "onnx":
             probs = _softmax(self.model.logits(prepared)[:n_core])
@@ -169,7 +176,7 @@ class Predictor:
 
         live = [i for i, (p, _) in enumerate(items) if p.n_points > 0]
         out = [np.zeros((0, self.model.cfg.num_classes), dtype=np.float32) for _ in items]
-        if len(live) <= 1 or self.backend != "torch":  # an exported graph takes one tile
+        if len(live) <= 1 or self.backend != "torch" or self.forest_alone:  # an exported graph takes one tile
             return [self.run(p, n) for p, n in items]
         t = time.perf_counter()
         merged = merge_tiles([items[i][0] for i in live])

@@ -72,6 +72,8 @@ class SegmentRun:
     write: str = "classification"  # or "extra-dim"
     probabilities: bool = False
     min_confidence: float = 0.0
+    #: the checkpoint forest's share of the probabilities (None: the checkpoint's; 0: network alone; 1: forest alone)
+    forest_weight: float | None = None
     keep_classes: tuple[int, ...] = (7, 18)  # noise keeps its class: the network has no noise class
     split_vegetation: bool = True
     workers: int = 1
@@ -92,6 +94,8 @@ class SegmentRun:
             raise OptionError(f"--write must be classification or extra-dim (got {self.write!r})")
         if self.compile not in ("auto", "on", "off"):
             raise OptionError(f"--compile must be auto, on or off (got {self.compile!r})")
+        if self.forest_weight is not None and not 0 <= self.forest_weight <= 1:
+            raise OptionError(f"--forest-weight must be in [0, 1] (got {self.forest_weight})")
         if not 0 <= self.min_confidence <= 1:
             raise OptionError(f"--min-confidence must be in [0, 1] (got {self.min_confidence})")
         if self.halo < 0:
@@ -115,6 +119,7 @@ class SegmentReport(StageReport):
     added_dims: list = field(default_factory=list)
     domain: dict = field(default_factory=dict)  # what the input looks like to the model (domain_check)
     plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
+    forest: dict | None = None  # the checkpoint's forest as run: trees and its share (None: the network alone)
 
     def stage_dict(self) -> dict:
         return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
@@ -122,6 +127,7 @@ class SegmentReport(StageReport):
                 "weights": weights_record(self.weights), "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
+                "forest": self.forest,
                 "timings_s": self.timings, "seconds_per_1e5": per_1e5(self.timings, self.points)}
 
 
@@ -198,6 +204,13 @@ def load_predictor(run: SegmentRun):
     from fgcloud.models.forest import forest_of
 
     forest = forest_of(state, weights, tuple(class_map.names), model.cfg.feature_set)
+    if run.forest_weight is not None:
+        if forest is None and run.forest_weight > 0:
+            raise OptionError(f"--forest-weight {run.forest_weight:g}: {weights} holds no forest (the shipped default "
+                              "does; fgcloud train --forest fits one)")
+        from dataclasses import replace
+
+        forest = None if run.forest_weight == 0 else replace(forest, weight=run.forest_weight)
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {},
                           forest=forest)
     return predictor, weights, device, inputs.get("domain") or {}
@@ -251,6 +264,9 @@ class SegmentStage(Stage):
         predictor, tiled = self.predictor, ctx.tiled
         self._check_codes(tiled.clouds, predictor.class_map)
         self.rep.device, self.rep.threads, self.rep.weights = predictor.device, torch.get_num_threads(), self.weights
+        forest = predictor.forest
+        self.rep.forest = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,
+                                                       "network_run": not predictor.forest_alone}
         self.rep.backend = predictor.backend
         self.timings["ground"] = predictor.attach(tiled, ctx.progress)
         self.rep.domain, reasons = domain_check(tiled, self.domain)

@@ -24,6 +24,7 @@ tree, every feature and leaf row in range, so a hostile file cannot index out of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit, prange
@@ -59,7 +60,12 @@ class Forest:
             raise ValueError(f"the forest takes {self.n_features} features a point, got an array of shape {x.shape}")
         if len(x) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
-        return _predict(x, self.feature, self.threshold, self.right, self.leaf_value, self.roots)
+        left, rgt, feat, thr, depth = self._lockstep
+        return _predict(x, left, rgt, feat, thr, self.right, depth, self.leaf_value, self.roots)
+
+    @cached_property
+    def _lockstep(self):
+        return _lockstep_arrays(self.feature, self.threshold, self.right, self.roots)
 
     def to_state(self) -> dict:
         """The checkpoint's ``"forest"`` table: tensors and plain data only."""
@@ -131,27 +137,73 @@ class Forest:
         return None
 
 
+#: points traversed together, tree by tree: one tree's nodes stay in cache while a block goes through it
+BLOCK = 256
+
+
+@njit(cache=True)
+def _lockstep_arrays(feature, threshold, right, roots):  # pragma: no cover - compiled
+    """Each node's children, split feature and threshold with leaves made fixed points (both children the leaf
+    itself), and each tree's depth: a traversal is then ``depth`` steps without a branch, and the points of a
+    block step together."""
+    n = feature.shape[0]
+    left = np.empty(n, np.int32)
+    rgt = np.empty(n, np.int32)
+    feat = np.empty(n, np.int32)
+    thr = np.empty(n, np.float32)
+    depth = np.zeros(n, np.int32)
+    tree_depth = np.zeros(roots.shape[0], np.int32)
+    t = 0
+    for i in range(n):
+        while t + 1 < roots.shape[0] and i >= roots[t + 1]:
+            t += 1
+        if feature[i] >= 0:
+            left[i] = i + 1
+            rgt[i] = right[i]
+            feat[i] = feature[i]
+            thr[i] = threshold[i]
+            depth[i + 1] = depth[i] + 1
+            depth[right[i]] = depth[i] + 1
+        else:
+            left[i] = i
+            rgt[i] = i
+            feat[i] = 0
+            thr[i] = np.inf
+            tree_depth[t] = max(tree_depth[t], depth[i])
+    return left, rgt, feat, thr, tree_depth
+
+
 @njit(parallel=True, cache=True, nogil=True)
-def _predict(x, feature, threshold, right, leaf_value, roots):  # pragma: no cover - compiled
+def _predict(x, left, rgt, feat, thr, leaf_row, tree_depth, leaf_value, roots):  # pragma: no cover - compiled
     n = x.shape[0]
     c = leaf_value.shape[1]
     trees = roots.shape[0]
-    out = np.zeros((n, c), np.float32)
+    out = np.empty((n, c), np.float32)
     scale = np.float32(1.0 / (255.0 * trees))
-    for i in prange(n):
-        acc = np.zeros(c, np.int32)
+    blocks = (n + BLOCK - 1) // BLOCK
+    for b in prange(blocks):
+        lo = b * BLOCK
+        m = min(n, lo + BLOCK) - lo
+        acc = np.zeros((m, c), np.int32)
+        cur = np.empty(m, np.int32)
         for t in range(trees):
-            node = roots[t]
-            while feature[node] >= 0:
-                if x[i, feature[node]] <= threshold[node]:
-                    node += 1
-                else:
-                    node = right[node]
-            row = right[node]
+            cur[:] = roots[t]
+            for _ in range(tree_depth[t]):
+                moved = 0
+                for k in range(m):  # independent points: their loads overlap
+                    node = cur[k]
+                    nxt = left[node] if x[lo + k, feat[node]] <= thr[node] else rgt[node]
+                    moved |= nxt ^ node
+                    cur[k] = nxt
+                if moved == 0:  # every point of the block is at its leaf
+                    break
+            for k in range(m):
+                row = leaf_row[cur[k]]
+                for j in range(c):
+                    acc[k, j] += leaf_value[row, j]
+        for k in range(m):
             for j in range(c):
-                acc[j] += leaf_value[row, j]
-        for j in range(c):
-            out[i, j] = acc[j] * scale
+                out[lo + k, j] = acc[k, j] * scale
     return out
 
 

@@ -35,8 +35,13 @@ PRETRAINED = {
                                  ("ground", "vegetation", "building", "water", "bridge"),
                                  "29 labelled ALS files from eight countries (France, the Netherlands, the US, "
                                  "Denmark, Canada, Australia, Poland, Afghanistan), 0.1-39 pt/m2"),
+    "fgnet-v0-multi-rf": Pretrained("fgnet-v0-multi-rf", "fgnet-v0", "fgnet-v0-multi-rf.pt", "v3",
+                                    ("ground", "vegetation", "building", "water", "bridge"),
+                                    "fgnet-v0-multi's network and a random forest on its inputs, fitted on the same "
+                                    "29 files; each point's probabilities are their mean"),
 }
-DEFAULT = "fgnet-v0-multi"  # chosen by transfer (docs/model-selection.md, benchmarks/results/transfer.json)
+#: chosen by transfer: the leave-one-country-out folds (docs/model-selection.md, benchmarks/results/loco_forest.json)
+DEFAULT = "fgnet-v0-multi-rf"
 
 
 def resolve_weights(name_or_path: str | None, option: str = "--weights") -> str:

@@ -295,7 +295,8 @@ def _stages_for(stage_args: list) -> list:
     stages = [make_stage(name, params) for name, params in stage_args]
     for stage in stages:
         if stage.name == "segment":
-            key = (stage.run_opts.weights, stage.run_opts.device, stage.run_opts.seed, stage.run_opts.batch_points)
+            key = (stage.run_opts.weights, stage.run_opts.device, stage.run_opts.seed, stage.run_opts.batch_points,
+                   stage.run_opts.forest_weight)
             if key in _PREDICTORS:
                 stage._predictor, stage.weights, stage.domain = _PREDICTORS[key]
             else:

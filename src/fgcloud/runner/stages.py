@@ -77,6 +77,7 @@ def segment_config(p: dict):
     return SegmentRun(weights=p["weights"], device=_v(p["device"]), threads=p["threads"],
                       tile_points=p.get("tile_points", 500_000), halo=p["halo"], write=_v(p["write"]),
                       probabilities=p["probabilities"], min_confidence=p["min_confidence"],
+                      forest_weight=p.get("forest_weight"),
                       keep_classes=codes(p["keep_classes"]), split_vegetation=p["split_vegetation"],
                       workers=p["workers"], prefetch=p["prefetch"], batch_points=p["batch_points"],
                       compile=p["compile_"], force=p.get("force", False), tmp_dir=p.get("tmp_dir"),

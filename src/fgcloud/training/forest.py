@@ -8,6 +8,7 @@ fitted trees are stored as arrays, and inference needs no scikit-learn.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -70,7 +71,7 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
     (the same network, the forest in its ``"forest"`` table) to ``out``, atomically. Returns a summary."""
     import torch  # noqa: F401 - the checkpoint's tensors
 
-    from fgcloud.io.writer import check_target
+    from fgcloud.io.writer import _umask, check_target
     from fgcloud.models.weights import load_model, save_checkpoint
 
     check_target(str(out), [], force, what="-o")
@@ -89,6 +90,7 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
     meta = {k: v for k, v in state.items() if k not in ("format", "model", "config", "class_map", "optimizer", "forest")
             and not k.startswith("_")}
     save_checkpoint(out, model, class_map, meta, extra={"forest": forest.to_state()})
+    os.chmod(out, 0o666 & ~_umask())  # a file to share, as fgcloud export writes (mkstemp's is 0600)
     summary = {"file": str(out), "trees": forest.n_trees, "nodes": int(len(forest.feature)), "seconds": round(seconds, 1),
                "points": forest.meta["points"]}
     if log:
