@@ -256,3 +256,33 @@ def test_low_noise_depth_is_at_least_half_a_coarse_cell(monkeypatch):
     monkeypatch.setattr(det, "low_depth", lambda dtm_low, cell: dtm_low)
     p, r = precision_recall()
     assert p < 0.95 and r >= 0.95, (p, r)
+
+
+def test_with_the_dtm_an_isolated_points_side_is_the_grounds(tile):
+    """ivf or paper points are 7 under the DTM and 18 over it when the DTM is built (--method ivf,dtm or
+    paper,dtm): a neighbourhood's mean puts an isolated point 4 m up under a canopy below its neighbours."""
+    xyz, _ = tile
+    inj = inject_noise(xyz, seed=3, share=0.001, kinds=("low", "high"))
+    x, y, z = inj.xyz[:, 0], inj.xyz[:, 1], inj.xyz[:, 2]
+    cfg = NoiseConfig(methods=parse_methods("ivf,dtm"))
+    flags = detect_array(inj.xyz, cfg)
+    grid_flags = detect_array(inj.xyz, NoiseConfig(methods=parse_methods("dtm")))  # the same DTM, no side bits
+    assert ((flags & det.DTM_SIDE) != 0).all() and not ((grid_flags & det.DTM_SIDE) != 0).any()
+    from fgcloud.filtering.detectors import NoiseRasters
+    from fgcloud.ground.dtm import occupied_density
+    from fgcloud.tiling.plan import Grid
+
+    g = Grid.covering(np.array([x.min(), y.min()]), np.array([x.max(), y.max()]))
+    rasters = NoiseRasters(g.x0, g.y0, g.x0 + g.nx * g.cell, g.y0 + g.ny * g.cell, occupied_density(x, y), cfg, None)
+    rasters.add(x, y, z)
+    rasters.finish()
+    under = z < rasters.dtm.at(x, y)[0]
+    assert np.array_equal((flags & det.BELOW) != 0, under) and 0 < under.sum() < len(z)
+    # the classes follow the side, whatever the neighbours' mean says (paper_low all True, then all False)
+    plain = (flags & (det.ELM | det.DTM_LOW | det.DTM_HIGH)) == 0  # as if paper flagged every point these did not
+    assert under[plain].sum() > 500 and (~under[plain]).sum() > 500
+    for paper_low in (np.ones(len(z), bool), np.zeros(len(z), bool)):
+        codes = det.noise_classes(flags | det.PAPER, paper_low)
+        assert np.array_equal(codes[plain], np.where(under[plain], 7, 18))
+    # without the DTM the paper's own side stands
+    assert (det.noise_classes(np.full(3, det.PAPER, np.uint8), np.array([True, False, True])) == [7, 18, 7]).all()

@@ -22,7 +22,7 @@ What each finds (docs/filter.md has the measurements):
          threshold / cell.
 ``ivf``  isolated voxel filter, after lidR ``ivf(res, n)``: voxels of ``ivf_res`` metres; a point with at
          most ``ivf_n`` other points in its 3 x 3 x 3 voxel block is noise (7 below the block's other
-         points, else 18). Finds isolated points anywhere; blind to clusters of more than n points.
+         points, else 18; with ``dtm`` among the methods, 7 under the DTM, else 18, as for ``paper``). Finds isolated points anywhere; blind to clusters of more than n points.
 ``dtm``  against fgcloud's own DTM (SMRF, ``fgcloud.ground.dtm``) made robust to low clusters first:
          cells of the minimum surface lower than the whole ring of cells around them (rings of 1, 2, 4
          and 8 cells) by ``dtm_low`` are pits; pits are grouped into connected components and a
@@ -52,6 +52,8 @@ from fgcloud.ground.dtm import Dtm, GroundConfig, RasterGrid, build_dtm
 
 #: per-point flags, one bit per detector (a uint8 column)
 PAPER, ELM, IVF, DTM_LOW, DTM_HIGH, BELOW = 1, 2, 4, 8, 16, 32
+#: BELOW is the DTM's side (under the ground surface), not ivf's block mean: set when the DTM is built
+DTM_SIDE = 64
 METHODS = ("paper", "elm", "ivf", "dtm")
 #: ``--method auto``: the combination with the best score under the rule in docs/filter.md ("How auto was
 #: chosen", fixed before it was scored): ``dtm`` (score 0.515; elm,dtm 0.516 ties within 0.005 and loses on
@@ -568,16 +570,25 @@ def tile_flags(parts, dtm: Dtm | None, bounds, halo: float, cfg: NoiseConfig, or
         out |= ivf_flags(parts, n_core, cfg, origin)
     if "dtm" in cfg.methods and dtm is not None:
         out |= high_flags(parts, n_core, dtm, bounds, halo, cfg, origin)
+        if "ivf" in cfg.methods or "paper" in cfg.methods:
+            # which side of the ground an isolated point is on: the DTM knows, a neighbourhood's mean does not (a
+            # point 4 m up under a 20 m canopy is below its neighbours, and high noise all the same)
+            x, y, z = parts[0]
+            under = np.asarray(z, np.float64) < dtm.at(x, y)[0]
+            out = (out & ~np.uint8(BELOW)) | np.where(under, np.uint8(BELOW), np.uint8(0)) | np.uint8(DTM_SIDE)
     return out
 
 
 def noise_classes(flags: np.ndarray, paper_low: np.ndarray | None = None) -> np.ndarray:
-    """ASPRS class (7 or 18) per flagged point, 0 where none: low detectors first, then high, then
-    ivf's and the paper's own side (``paper_low``: below the neighbours' mean height). (n,) uint8."""
+    """ASPRS class (7 or 18) per flagged point, 0 where none: low detectors first, then high, then the side of
+    the ground an ivf or paper point is on: the DTM's (``DTM_SIDE``: with ``dtm`` among the methods), else ivf's
+    block mean and the paper's neighbours' mean (``paper_low``). (n,) uint8."""
     out = np.zeros(len(flags), np.uint8)
     paper = (flags & PAPER) != 0
     if paper_low is not None:
-        out[paper] = np.where(paper_low[paper], LOW_NOISE, HIGH_NOISE)
+        side = (flags & DTM_SIDE) != 0
+        low = np.where(side, (flags & BELOW) != 0, paper_low)
+        out[paper] = np.where(low[paper], LOW_NOISE, HIGH_NOISE)
     ivf = (flags & IVF) != 0
     out[ivf] = np.where((flags[ivf] & BELOW) != 0, LOW_NOISE, HIGH_NOISE)
     out[(flags & DTM_HIGH) != 0] = HIGH_NOISE
