@@ -49,8 +49,8 @@ from rf_baseline import geometric_features  # noqa: E402
 from fgcloud.classes import ClassMap  # noqa: E402
 from fgcloud.evaluation.metrics import confusion, evaluate_clouds, scores  # noqa: E402
 from fgcloud.io import open_cloud  # noqa: E402
-from fgcloud.models.pretrained import PRETRAINED, resolve_weights  # noqa: E402
 from fgcloud.models.forest import forest_of  # noqa: E402
+from fgcloud.models.pretrained import PRETRAINED, resolve_weights  # noqa: E402
 from fgcloud.models.weights import load_model  # noqa: E402
 from fgcloud.training.trainer import load_config, load_labelled  # noqa: E402
 

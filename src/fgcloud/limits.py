@@ -136,7 +136,7 @@ def check_value(option: str, value, valid: Range) -> None:
     except OverflowError:
         number = math.inf
     if not valid.holds(number):
-        shown = str(value) if isinstance(value, int) else f"{number:g}"
+        shown = str(value) if isinstance(value, int) else f"{number:.10g}"
         raise OptionError(f"{option} {shown}: out of range; valid: {valid.describe()}")
 
 

@@ -187,3 +187,67 @@ def test_forest_weight_overrides_the_checkpoints_share(tmp_path, tiny_weights, s
     assert res.exit_code == 2 and "holds no forest" in res.stderr and not out.exists()
     res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--forest-weight", "1.5"])
     assert res.exit_code == 2 and "--forest-weight" in res.stderr and not out.exists()
+
+
+def _raw(feature, right, threshold=None, leaves=4, roots=(0,)):
+    n = len(feature)
+    return Forest(np.array(feature, np.int8), np.array(threshold or [0.0] * n, np.float32), np.array(right, np.int32),
+                  np.full((leaves, 5), 51, np.uint8), np.array(roots, np.int64), tuple(DEFAULT_CLASS_MAP.names), "v2", 10)
+
+
+def test_a_node_with_two_parents_or_a_tree_too_deep_is_refused():
+    """A node reached from two splits passed the first check and made the lock-step depth short: the traversal
+    stopped on a split and read a node index as a leaf row (a reviewer's crafted file; a segfault at scale)."""
+    #          0  1  2   3  4   5  6  7  8
+    two = _raw([0, 0, 0, -1, 0, -1, 0, -1, -1], [4, 3, 6, 0, 6, 1, 8, 2, 3])
+    assert two.problem() == "a node with no parent or with two"
+    chain_f, chain_r = [], []
+    for i in range(60):  # a valid tree 60 levels deep: each split's left child a leaf
+        chain_f += [0, -1]
+        chain_r += [2 * i + 2, i]
+    chain_f.append(-1)
+    chain_r.append(60)
+    deep = _raw(chain_f, chain_r, leaves=61)
+    assert "60 levels deep" in deep.problem()
+    ok = _raw([0, -1, -1], [2, 0, 1], leaves=2)
+    assert ok.problem() is None and np.allclose(ok.predict_proba(np.zeros((2, 10), np.float32)).sum(1), 1.0)
+    skew = Forest(ok.feature, ok.threshold, ok.right, np.full((2, 5), 200, np.uint8), ok.roots, ok.classes, "v2", 10)
+    assert skew.problem() == "a leaf whose class probabilities do not sum to 1"
+
+
+@pytest.mark.parametrize("change", ["bfloat16", "meta"])
+def test_odd_tensor_types_and_meta_are_one_line_errors(tmp_path, tiny_weights, sample_features, change):
+    table = small_forest(sample_features).to_state()
+    if change == "bfloat16":
+        table["threshold"] = table["threshold"].to(torch.bfloat16)
+    else:
+        table["meta"] = [1, 2]
+    model, cmap, _ = load_model(tiny_weights)
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, model, cmap, {}, extra={"forest": table})
+    out = tmp_path / "o.laz"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(bad)])
+    assert res.exit_code == 2 and "forest is not valid" in res.stderr and not out.exists(), res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_an_onnx_export_carries_the_forest(tmp_path, tiny_weights, sample_features):
+    """The export labels as its checkpoint does: the forest rides in its metadata (arrays as base64 of fixed
+    dtypes), so --weights x.onnx is not silently the network alone."""
+    pytest.importorskip("onnxruntime")
+    model, cmap, _ = load_model(tiny_weights)
+    both = tmp_path / "both.pt"
+    save_checkpoint(both, model, cmap, {}, extra={"forest": small_forest(sample_features).to_state()})
+    onnx_file = tmp_path / "both.onnx"
+    res = runner.invoke(app, ["export", "--weights", str(both), "-o", str(onnx_file)])
+    assert res.exit_code == 0 and "forest of 6 trees" in res.stderr, res.output
+    outs = {}
+    for name, weights in (("pt", both), ("onnx", onnx_file)):
+        outs[name] = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(outs[name]), "--weights", str(weights),
+                                  "--keep-classes", "none", "--report", str(tmp_path / f"{name}.json")])
+        assert res.exit_code in (0, 3), res.output
+    import json
+
+    assert json.loads((tmp_path / "onnx.json").read_text())["forest"]["trees"] == 6
+    assert (classes_of(outs["pt"]) == classes_of(outs["onnx"])).mean() > 0.999

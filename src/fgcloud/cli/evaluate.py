@@ -25,6 +25,9 @@ from fgcloud.runner.report import strict_json
 def evaluate_cmd(
     files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ/PLY files, folders or quoted globs.")],
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help=f"Checkpoint, an .onnx export or a shipped model's name (default: {DEFAULT_MODEL}).")] = None,
+    forest_weight: Annotated[Optional[float], typer.Option("--forest-weight", help="The share of the checkpoint's "
+                             "forest in each point's probabilities, as segment's (0: the network alone; 1: the "
+                             "forest alone).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
@@ -68,11 +71,11 @@ def evaluate_cmd(
     dev = resolve_device(device.value)
     with open_clouds(files, crop=crop, skip_outside=len(files) > 1) as clouds:
         # the inputs are checked first: a checkpoint on --backend onnx takes ~20 s to export
-        from fgcloud.models.forest import forest_of
+        from fgcloud.models.forest import forest_of, with_weight
 
         path = resolve_weights(weights)
         model, class_map, state = load_network(path, dev, backend.value)
-        forest = forest_of(state, path, tuple(class_map.names), model.cfg.feature_set)
+        forest = with_weight(forest_of(state, path, tuple(class_map.names), model.cfg.feature_set), forest_weight, path)
         class_map.for_source(source)  # refuse an unknown source before any work
         if proto:
             protocols.check_classes(proto, class_map.names)
@@ -82,6 +85,7 @@ def evaluate_cmd(
                               device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest)
         if res["points"]:
             warn(clouds, "evaluate")
+    res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight}
     if res["points"] == 0:
         raise InputError(f"{', '.join(files)}: no labelled points: none of the files' classes is in the model's "
                          f"class map ({', '.join(str(c) for c in sorted(class_map.codes))})")

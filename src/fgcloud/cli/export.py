@@ -42,4 +42,6 @@ def export_cmd(
     if not quiet:
         meta = done["metadata"]
         say(f"fgcloud export: {meta['weights']} -> {done['file']} ({done['format']}, {done['bytes'] / 1e6:.1f} MB, "
-            f"{done['seconds']:.1f} s; classes {', '.join(meta['class_map']['names'])})")
+            f"{done['seconds']:.1f} s; classes {', '.join(meta['class_map']['names'])}"
+            + (f"; its forest of {len(meta['forest']['roots']['shape']) and meta['forest']['roots']['shape'][0]} trees "
+               "in the metadata" if meta.get("forest") else "") + ")")

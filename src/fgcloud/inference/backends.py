@@ -272,11 +272,10 @@ def load_network(weights: str, device: str, backend: str = "auto", threads: int 
         meta = metadata(model, state, Path(weights).name, sha256(weights))
         data = export_onnx_bytes(model, meta)
         meta["export_s"] = time.perf_counter() - t
-    if not is_onnx(weights):  # the checkpoint's forest (models.forest) runs beside the exported network
-        from fgcloud.models.weights import read_checkpoint
+    if meta.get("forest") is not None:  # the checkpoint's forest, carried in the export (models.export.metadata)
+        from fgcloud.models.forest import table_from_json
 
-        forest = read_checkpoint(weights).get("forest")
-        meta = {**meta, **({"forest": forest} if forest is not None else {})}
+        meta = {**meta, "forest": table_from_json(meta["forest"], str(weights))}
     network = OnnxNetwork(onnx_session(data, device, threads, str(weights)), meta, str(weights))
     try:
         class_map = ClassMap.from_dict(meta["class_map"])

@@ -201,16 +201,10 @@ def load_predictor(run: SegmentRun):
         raise OptionError("--compile on applies to the torch backend; onnxruntime optimises its graph itself")
     batch = run.batch_points if run.batch_points >= 0 else default_batch_points(device)
     inputs = state.get("inputs") or {}
-    from fgcloud.models.forest import forest_of
+    from fgcloud.models.forest import forest_of, with_weight
 
-    forest = forest_of(state, weights, tuple(class_map.names), model.cfg.feature_set)
-    if run.forest_weight is not None:
-        if forest is None and run.forest_weight > 0:
-            raise OptionError(f"--forest-weight {run.forest_weight:g}: {weights} holds no forest (the shipped default "
-                              "does; fgcloud train --forest fits one)")
-        from dataclasses import replace
-
-        forest = None if run.forest_weight == 0 else replace(forest, weight=run.forest_weight)
+    forest = with_weight(forest_of(state, weights, tuple(class_map.names), model.cfg.feature_set), run.forest_weight,
+                         weights)
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {},
                           forest=forest)
     return predictor, weights, device, inputs.get("domain") or {}

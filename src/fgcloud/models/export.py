@@ -172,12 +172,15 @@ def metadata(model: FGNet, state: dict, weights_name: str, weights_sha256: str =
     """What an exported file carries: enough to label a file without the checkpoint, and the SHA-256 of
     the checkpoint it came from (``inference.backends`` uses an export beside a checkpoint only when it matches)."""
     from fgcloud import __version__
+    from fgcloud.models.forest import table_to_json
 
     return {"format": EXPORT_FORMAT, "fgcloud_version": __version__, "weights": weights_name,
             "weights_sha256": weights_sha256,
             "config": json.loads(json.dumps(model.cfg.to_dict())), "class_map": state["class_map"],
             "feature_set": model.cfg.feature_set, "inputs": state.get("inputs") or {},
-            "input_names": input_names(model.cfg.stages), "output_names": ["logits"]}
+            "input_names": input_names(model.cfg.stages), "output_names": ["logits"],
+            # the checkpoint's forest (models.forest) rides along: the export labels as the checkpoint does
+            **({"forest": table_to_json(state["forest"])} if state.get("forest") is not None else {})}
 
 
 def example_inputs(model: FGNet, points: int = 4096, seed: int = 0) -> tuple[torch.Tensor, ...]:

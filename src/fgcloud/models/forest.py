@@ -32,6 +32,10 @@ from numba import njit, prange
 from fgcloud.errors import InputError
 
 FORMAT = "fgcloud-forest-1"
+#: what a forest may be (a hostile file must not make segment run for hours): trees, depth, nodes
+MAX_TREES, MAX_DEPTH, MAX_NODES = 1024, 48, 1 << 24
+ARRAYS = (("feature", np.int8), ("threshold", np.float32), ("right", np.int32), ("leaf_value", np.uint8),
+          ("roots", np.int64))
 
 
 @dataclass(frozen=True)
@@ -87,12 +91,17 @@ class Forest:
             raise bad(f"format {table.get('format') if isinstance(table, dict) else type(table).__name__!r}, "
                       f"expected {FORMAT!r}")
         arrays = {}
-        for key, dtype in (("feature", np.int8), ("threshold", np.float32), ("right", np.int32),
-                           ("leaf_value", np.uint8), ("roots", np.int64)):
+        for key, dtype in ARRAYS:
             value = table.get(key)
-            if not hasattr(value, "numpy"):
+            if isinstance(value, np.ndarray):  # an ONNX export's metadata (models.export)
+                arrays[key] = np.ascontiguousarray(value)
+            elif hasattr(value, "numpy") and hasattr(value, "dtype"):
+                try:
+                    arrays[key] = np.ascontiguousarray(value.numpy())
+                except (TypeError, RuntimeError):  # a tensor type numpy has not (bfloat16, ...)
+                    raise bad(f"{key!r} is {value.dtype}, expected {np.dtype(dtype)}") from None
+            else:
                 raise bad(f"no {key!r} tensor")
-            arrays[key] = np.ascontiguousarray(value.numpy())
             if arrays[key].dtype != dtype:
                 raise bad(f"{key!r} is {arrays[key].dtype}, expected {np.dtype(dtype)}")
         try:
@@ -104,8 +113,11 @@ class Forest:
             raise bad(f"{type(exc).__name__}: {exc}") from None
         if not 0.0 <= weight <= 1.0:
             raise bad(f"weight {weight} outside 0..1")
+        meta = table.get("meta") or {}
+        if not isinstance(meta, dict):
+            raise bad(f"its meta is a {type(meta).__name__}, not a table")
         forest = cls(arrays["feature"], arrays["threshold"], arrays["right"], arrays["leaf_value"], arrays["roots"],
-                     classes, feature_set, n_features, weight, dict(table.get("meta") or {}))
+                     classes, feature_set, n_features, weight, dict(meta))
         why = forest.problem()
         if why:
             raise bad(why)
@@ -121,6 +133,9 @@ class Forest:
             return "leaf values do not match the classes"
         if n == 0 or roots.ndim != 1 or len(roots) == 0 or roots[0] != 0 or (np.diff(roots) <= 0).any() or roots[-1] >= n:
             return "tree roots out of order"
+        if len(roots) > MAX_TREES or n > MAX_NODES or len(self.leaf_value) > n:
+            return f"{len(roots):,} trees, {n:,} nodes, {len(self.leaf_value):,} leaf rows: at most {MAX_TREES:,} trees " \
+                   f"and {MAX_NODES:,} nodes, a leaf row a node at most"
         if self.n_features < 1 or (f >= self.n_features).any() or (f < -1).any():
             return "a split on a feature out of range"
         tree_end = np.append(roots[1:], n)[np.searchsorted(roots, np.arange(n), side="right") - 1]
@@ -129,11 +144,24 @@ class Forest:
         # children come after their parent and inside its tree: every path ends at a leaf
         if (node + 1 >= tree_end[node]).any() or (r[node] <= node).any() or (r[node] >= tree_end[node]).any():
             return "a child outside its tree or before its parent"
+        # a tree: every node but a root has exactly one parent (a node reached twice would make the depth, and
+        # so the lock-step traversal's stop, wrong)
+        parents = np.bincount(np.concatenate([node + 1, r[node]]), minlength=n)
+        is_root = np.zeros(n, bool)
+        is_root[roots] = True
+        if (parents[~is_root] != 1).any() or (parents[is_root] != 0).any():
+            return "a node with no parent or with two"
         leaf = ~split
         if (r[leaf] < 0).any() or (r[leaf] >= len(self.leaf_value)).any():
             return "a leaf row out of range"
         if not np.isfinite(self.threshold[split]).all():
             return "a threshold that is not finite"
+        sums = self.leaf_value.astype(np.int64).sum(axis=1)
+        if (np.abs(sums - 255) > (len(self.classes) + 1) // 2).any():
+            return "a leaf whose class probabilities do not sum to 1"
+        depth = int(self._lockstep[-1].max())
+        if depth > MAX_DEPTH:
+            return f"a tree {depth} levels deep: at most {MAX_DEPTH}"
         return None
 
 
@@ -240,6 +268,60 @@ def from_sklearn(rf, classes: tuple[str, ...], feature_set: str, weight: float =
     if why:
         raise ValueError(f"internal error: the converted forest is not valid ({why})")
     return forest
+
+
+def with_weight(forest: Forest | None, weight: float | None, source: str) -> Forest | None:
+    """``forest`` at the share ``--forest-weight`` asks for: None keeps the checkpoint's, 0 drops the forest (the
+    network alone); a share above 0 for weights without a forest is an ``OptionError``."""
+    from dataclasses import replace
+
+    from fgcloud.errors import OptionError
+
+    if weight is None:
+        return forest
+    if not 0.0 <= weight <= 1.0:  # NaN too
+        raise OptionError(f"--forest-weight must be in [0, 1] (got {weight})")
+    if forest is None:
+        if weight > 0:
+            raise OptionError(f"--forest-weight {weight:.10g}: {source} holds no forest (the shipped default and its "
+                              "ONNX export do; fgcloud train --forest fits one)")
+        return None
+    return None if weight == 0 else replace(forest, weight=float(weight))
+
+
+def table_to_json(table: dict) -> dict:
+    """A checkpoint's forest table as plain JSON (arrays as base64 of their little-endian bytes), for an ONNX
+    export's metadata: the export then labels as its checkpoint does."""
+    import base64
+
+    out = {k: v for k, v in table.items() if k not in dict(ARRAYS)}
+    for key, dtype in ARRAYS:
+        a = np.ascontiguousarray(table[key].numpy() if hasattr(table[key], "numpy") else table[key], dtype=dtype)
+        out[key] = {"shape": list(a.shape), "base64": base64.b64encode(a.astype(a.dtype.newbyteorder("<")).tobytes())
+                    .decode("ascii")}
+    return out
+
+
+def table_from_json(doc, source: str) -> dict:
+    """``table_to_json``'s inverse: each array decoded as its fixed dtype (never one the file names), its
+    shape checked against its bytes; ``Forest.from_state`` then checks the forest."""
+    import base64
+    import binascii
+
+    if not isinstance(doc, dict):
+        raise InputError(f"{source}: the export's forest is not a table")
+    table = dict(doc)
+    for key, dtype in ARRAYS:
+        entry = doc.get(key)
+        try:
+            raw = base64.b64decode(entry["base64"], validate=True)
+            shape = tuple(int(s) for s in entry["shape"])
+            a = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype)
+            table[key] = a.reshape(shape)
+        except (TypeError, KeyError, ValueError, binascii.Error) as exc:
+            raise InputError(f"{source}: the export's forest array {key!r} is not readable ({type(exc).__name__})") \
+                from None
+    return table
 
 
 def forest_of(state: dict, source: str, classes: tuple[str, ...] | None = None,

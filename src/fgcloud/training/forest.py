@@ -74,6 +74,14 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
     from fgcloud.io.writer import _umask, check_target
     from fgcloud.models.weights import load_model, save_checkpoint
 
+    if str(out) == "-":
+        raise OptionError("-o -: a checkpoint is a binary file; give a file name")
+    try:
+        import sklearn  # noqa: F401 - before minutes of features, not after
+    except ImportError:
+        raise OptionError("fitting a forest needs scikit-learn: pip install 'fgcloud[train]'") from None
+    if not cfg.train:
+        raise OptionError("the config has no training files to fit the forest on")
     check_target(str(out), [], force, what="-o")
     model, class_map, state = load_model(weights)
     inputs = state.get("inputs") or {}
