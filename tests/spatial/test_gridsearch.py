@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgcloud.spatial import gridsearch
+from fgcloud.spatial import grid, gridsearch
 from tests.conftest import FIXTURES, SAMPLE, read_xyz
 
 
@@ -110,9 +110,9 @@ def test_vector_kernel_is_bit_identical_to_the_scalar_kernel(k, r):
 
 def test_z_keys_order_like_the_floats_and_invert():
     z = np.array([-np.inf, -3.5, -1e-30, -0.0, 0.0, 1e-30, 2.0, 7e5, np.inf], np.float32)
-    keys = np.array([gridsearch._zkey(v) for v in z], np.uint64)
+    keys = np.array([grid.zkey(v) for v in z], np.uint64)
     assert np.all(np.diff(keys.astype(np.int64)) >= 0) and keys[3] < keys[4]  # -0 just below +0
-    back = np.array([gridsearch._zkey_inverse(np.uint32(k)) for k in keys], np.float32)
+    back = np.array([grid.zkey_inverse(np.uint32(k)) for k in keys], np.float32)
     assert np.array_equal(back.view(np.uint32), z.view(np.uint32))
 
 

@@ -4,7 +4,7 @@ The network's sampling chain needs, at every level, each point's k nearest point
 level (unbounded: no radius). A k-d tree (pykdtree) answers that in ~1.1 us a point here (2 threads);
 this kernel in 0.4-0.5 us by using what ALS data is, a 2.5-D surface: the points are
 bucketed into square x-y columns sized for ``POINTS_PER_COLUMN`` points each and sorted by z in
-each column (``gridsearch._build``). A query scans rings of columns around its own, outwards; in
+each column (the column grid of ``grid``). A query scans rings of columns around its own, outwards; in
 each column only the z-slice that the current k-th distance allows (a binary search); it stops
 when the k-th distance is no farther than the nearest column not yet scanned. Queries run in the
 grid's order, and each starts from a bound given by the previous one's k-th distance. Where the
@@ -28,7 +28,7 @@ from numba import njit
 
 from fgcloud._threads import split
 from fgcloud.spatial._llvm import LANES, bits_f32, scan_insert
-from fgcloud.spatial.gridsearch import _lower, _rect_gap2, _window
+from fgcloud.spatial.grid import column_keys, column_of, column_starts, grid_shape, lower, rect_gap2, upper, window
 
 #: points per column the grid is sized for, over the bounding box. Level-0 k = 16 of 5x10^5 points, median of 3
 #: (s): BCTS 0.43 / 0.31 / 0.26 / 0.32 at 8 / 16 / 32 / 64, pykdtree 0.54; IGN 2.9x10^5 points 0.11 at 8-32, 0.13
@@ -66,8 +66,7 @@ def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     # gets columns of ~POINTS_PER_COLUMN points along it
     cell = max(cell, max(wx, wy) * POINTS_PER_COLUMN / n, 1e-6)
     for attempt in range(2):
-        nx = int(wx / cell) + 1
-        ny = int(wy / cell) + 1
+        nx, ny = grid_shape(x0, y0, float(hi[0]), float(hi[1]), cell)
         if nx * ny > MAX_COLUMNS_PER_POINT * n:
             return knn(pts, pts, k)
         order, start = _columns(pts, cell, x0, y0, nx, ny)
@@ -91,15 +90,13 @@ def knn_self(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _columns(pts: np.ndarray, cell: float, x0: float, y0: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
     """The grid's order (points by column, then z) and each column's first position ((nx * ny + 1,))."""
-    ix = np.minimum(np.floor((pts[:, 0].astype(np.float64) - x0) / cell).astype(np.int64), nx - 1)
-    iy = np.minimum(np.floor((pts[:, 1].astype(np.float64) - y0) / cell).astype(np.int64), ny - 1)
-    col = ix * ny + iy
+    col = column_keys(pts, cell, x0, y0, nx, ny)
     bits = pts[:, 2].view(np.uint32)
-    zkey = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))  # orders as z does
+    zkey = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))  # orders as z does (grid.zkey)
+    # ties of (column, z) in the order this sort leaves them: that order decides which of several tied
+    # neighbours the vector kernel keeps, so it stays as it was
     order = np.argsort((col.astype(np.uint64) << np.uint64(32)) | zkey.astype(np.uint64))
-    start = np.zeros(nx * ny + 1, np.int64)
-    np.cumsum(np.bincount(col, minlength=nx * ny), out=start[1:])
-    return order, start
+    return order, column_starts(col, nx * ny)
 
 
 @njit(inline="always", cache=True)
@@ -111,8 +108,7 @@ def _query_setup(p, order, xs, ys, zs, cell, x0, y0, nx, ny, prev_kth, px, py, p
     """
     qx, qy, qz = xs[p], ys[p], zs[p]
     fx, fy, fz = np.float64(qx), np.float64(qy), np.float64(qz)
-    cx = min(int(math.floor((fx - x0) / cell)), nx - 1)
-    cy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+    cx, cy = column_of(fx, fy, cell, x0, y0, nx, ny)
     start_bound = np.inf
     if prev_kth >= 0.0:
         reach = (prev_kth + math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)) * (1.0 + 1e-5) + margin
@@ -139,7 +135,7 @@ def _knn_kernel(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist,
                 for ix in range(cx - ring, cx + ring + 1):
                     step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
                     for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
-                        a, b, zmax = _window(ix, iy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                        a, b, zmax = window(ix, iy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                         for q in range(a, b):
                             if zs[q] > zmax:
                                 break
@@ -186,18 +182,6 @@ def _knn_kernel(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist,
             idx[me, t] = bi[t]
 
 
-@njit(cache=True)
-def _upper(zs, a, b, z):  # pragma: no cover - compiled
-    """First position in zs[a:b] with zs > z."""
-    while a < b:
-        h = (a + b) >> 1
-        if zs[h] <= z:
-            a = h + 1
-        else:
-            b = h
-    return a
-
-
 @njit(nogil=True, cache=True)
 def _knn_kernel_vec(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, dist, idx):  # pragma: no cover
     """``_knn_kernel`` for k <= LANES with the vector buffer of ``_llvm.scan_insert``: keys
@@ -219,12 +203,12 @@ def _knn_kernel_vec(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, d
                 for ix in range(cx - ring, cx + ring + 1):
                     if ix < 0 or ix >= nx:
                         continue
-                    gx = _rect_gap2(fx, x0 + ix * cell, x0 + (ix + 1) * cell)
+                    gx = rect_gap2(fx, x0 + ix * cell, x0 + (ix + 1) * cell)
                     step = 1 if ix == cx - ring or ix == cx + ring else 2 * ring
                     for iy in range(cy - ring, cy + ring + 1, max(step, 1)):
                         if iy < 0 or iy >= ny:
                             continue
-                        g2 = gx + _rect_gap2(fy, y0 + iy * cell, y0 + (iy + 1) * cell)
+                        g2 = gx + rect_gap2(fy, y0 + iy * cell, y0 + (iy + 1) * cell)
                         gap = max(math.sqrt(g2) - margin, 0.0)
                         if gap * gap > bound:
                             continue
@@ -235,8 +219,8 @@ def _knn_kernel_vec(lo, hi, k, cell, order, start, xs, ys, zs, x0, y0, nx, ny, d
                             continue
                         if bound < np.inf:
                             half = math.sqrt(max(bound - gap * gap, 0.0)) + margin
-                            e = _upper(zs, a, b, fz + half)
-                            a = _lower(zs, a, e, fz - half)
+                            e = upper(zs, a, b, fz + half)
+                            a = lower(zs, a, e, fz - half)
                             b = e
                         scan_insert(keys, xs, ys, zs, pos, a, b, -1, qx, qy, qz)
                         if keys[k - 1] != empty:

@@ -40,6 +40,7 @@ from numba import njit, prange
 from fgcloud.signals import checkpoint, native
 from fgcloud.spatial._llvm import LANES, bits_f32, f32_bits, scan_insert
 from fgcloud.spatial.distinct import distinct_rows
+from fgcloud.spatial.grid import build, column_of, grid_shape, lower, window, zkey_inverse
 
 _LOCK = threading.Lock()
 #: columns a grid may have per point before the cell is widened (bounds memory on sparse tiles)
@@ -70,116 +71,9 @@ def _ranges(pts):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _zkey(z):  # pragma: no cover - compiled
-    """An order-preserving uint32 image of a float32 (negative values reversed below positive)."""
-    b = f32_bits(z)
-    return ~b if b >> np.uint32(31) else b | np.uint32(0x80000000)
-
-
-@njit(cache=True)
-def _zkey_inverse(key):  # pragma: no cover - compiled
-    b = np.uint32(key)
-    return bits_f32(b ^ np.uint32(0x80000000) if b >> np.uint32(31) else ~b)
-
-
-@njit(parallel=True, cache=True)
-def _build(pts, cell, x0, y0, nx, ny):  # pragma: no cover - compiled
-    m = pts.shape[0]
-    col = np.empty(m, np.int64)
-    for i in prange(m):
-        ix = min(int(math.floor((np.float64(pts[i, 0]) - x0) / cell)), nx - 1)
-        iy = min(int(math.floor((np.float64(pts[i, 1]) - y0) / cell)), ny - 1)
-        col[i] = ix * ny + iy
-    start = np.zeros(nx * ny + 1, np.int64)
-    for i in range(m):
-        start[col[i] + 1] += 1
-    for c in range(nx * ny):
-        start[c + 1] += start[c]
-    order = np.empty(m, np.int64)
-    fill = start[:-1].copy()
-    for i in range(m):
-        c = col[i]
-        order[fill[c]] = i
-        fill[c] += 1
-    zs = np.empty(m, np.float32)
-    for p in prange(m):
-        zs[p] = pts[order[p], 2]
-    # sort each column by z, stably (insertion sort: columns hold tens of points; merge sort for
-    # the tall ones, walls or very dense scans)
-    n_cols = nx * ny
-    n_chunks = (n_cols + 1023) // 1024
-    for ch in prange(n_chunks):
-        for c in range(ch * 1024, min(n_cols, (ch + 1) * 1024)):
-            a = start[c]
-            if start[c + 1] - a > 64:
-                o = np.argsort(zs[a : start[c + 1]], kind="mergesort")
-                order[a : start[c + 1]] = order[a : start[c + 1]][o]
-                zs[a : start[c + 1]] = zs[a : start[c + 1]][o]
-                continue
-            for p in range(a + 1, start[c + 1]):
-                v = order[p]
-                zv = zs[p]
-                q = p - 1
-                while q >= a and zs[q] > zv:
-                    order[q + 1] = order[q]
-                    zs[q + 1] = zs[q]
-                    q -= 1
-                order[q + 1] = v
-                zs[q + 1] = zv
-    xs = np.empty(m, np.float32)
-    ys = np.empty(m, np.float32)
-    zkey = np.empty(m, np.uint32)
-    for p in prange(m):
-        v = order[p]
-        xs[p] = pts[v, 0]
-        ys[p] = pts[v, 1]
-        zkey[p] = _zkey(zs[p])
-    return order, start, xs, ys, zs, zkey
-
-
-@njit(cache=True)
-def _lower(zs, a, b, z):  # pragma: no cover - compiled
-    """First position in zs[a:b] with zs >= z."""
-    while a < b:
-        h = (a + b) >> 1
-        if zs[h] < z:
-            a = h + 1
-        else:
-            b = h
-    return a
-
-
-@njit(cache=True)
 def _query(xs, ys, zs, me):  # pragma: no cover - compiled
     """The float32 coordinates of stored point ``me`` and their float64 copies (for the pruning)."""
     return xs[me], ys[me], zs[me], np.float64(xs[me]), np.float64(ys[me]), np.float64(zs[me])
-
-
-@njit(cache=True)
-def _rect_gap2(q, lo, hi):  # pragma: no cover - compiled
-    if q < lo:
-        return (lo - q) * (lo - q)
-    if q > hi:
-        return (q - hi) * (q - hi)
-    return 0.0
-
-
-@njit(cache=True)
-def _window(cx, cy, fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny):  # pragma: no cover
-    """(first, end, z limit) of the candidates of column (cx, cy) within ``bound`` (squared) of
-    the query, or an empty range when the column is outside the grid or beyond the bound."""
-    if cx < 0 or cy < 0 or cx >= nx or cy >= ny:
-        return 0, 0, 0.0
-    gx = _rect_gap2(fx, x0 + cx * cell, x0 + (cx + 1) * cell)
-    gy = _rect_gap2(fy, y0 + cy * cell, y0 + (cy + 1) * cell)
-    gap = max(math.sqrt(gx + gy) - margin, 0.0)
-    if gap * gap > bound:
-        return 0, 0, 0.0
-    c = cx * ny + cy
-    a = start[c]
-    b = start[c + 1]
-    half = math.sqrt(max(bound - gap * gap, 0.0)) + margin
-    return _lower(zs, a, b, fz - half), b, fz + half
 
 
 @njit(cache=True)
@@ -213,8 +107,7 @@ def _stats_kernel(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, s
             if i >= n:
                 continue
             qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
-            ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
-            iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+            ix, iy = column_of(fx, fy, cell, x0, y0, nx, ny)
             cnt = 0
             bound = np.float64(r2)
             if prev_kth >= 0.0:
@@ -228,7 +121,7 @@ def _stats_kernel(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, order, s
             for t in range(offx.shape[0]):
                 if _beyond(offx[t], offy[t], cell, margin, bound):
                     break
-                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                p, b, zmax = window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                 while p < b:
                     zp = zs[p]
                     if np.float64(zp) > zmax:
@@ -287,14 +180,13 @@ def _stats_kernel_counted(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, 
             if i >= n:
                 continue
             qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
-            ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
-            iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+            ix, iy = column_of(fx, fy, cell, x0, y0, nx, ny)
             cnt = 0
             bound = np.float64(r2)
             for t in range(offx.shape[0]):
                 if _beyond(offx[t], offy[t], cell, margin, bound):
                     break
-                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0,
+                p, b, zmax = window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0,
                                      nx, ny)
                 while p < b:
                     zp = zs[p]
@@ -391,8 +283,7 @@ def _stats_kernel_vec(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, orde
                 continue
             qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
             if not (start[last] <= me < start[last + 1]) or last < 0:
-                ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
-                iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+                ix, iy = column_of(fx, fy, cell, x0, y0, nx, ny)
                 last = ix * ny + iy
                 for t in range(9):
                     wlo[t] = -1
@@ -436,7 +327,7 @@ def _stats_kernel_vec(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, orde
                     t = row * 3 + dy
                     p = wlo[t]
                     if p < 0:
-                        p = _lower(zs, a, b, zlo)
+                        p = lower(zs, a, b, zlo)
                     else:
                         while p > a and np.float64(zs[p - 1]) >= zlo:
                             p -= 1
@@ -482,7 +373,7 @@ def _stats_kernel_vec(lo, hi, count, s1, s2, sz, n, k, r, cell, offx, offy, orde
                 d = np.float64(np.float32(math.sqrt(bits_f32(np.uint32(key >> np.uint64(32))))))
                 a1 += d
                 a2 += d * d
-                az += np.float64(_zkey_inverse(np.uint32(key & np.uint64(0xFFFFFFFF))))
+                az += np.float64(zkey_inverse(np.uint32(key & np.uint64(0xFFFFFFFF))))
                 cnt += 1
             count[i] = cnt
             s1[i] = a1
@@ -502,13 +393,12 @@ def _count_kernel(lo, hi, count, n, k, r, cell, offx, offy, order, start, xs, ys
             if i >= n:
                 continue
             qx, qy, qz, fx, fy, fz = _query(xs, ys, zs, me)
-            ix = min(int(math.floor((fx - x0) / cell)), nx - 1)
-            iy = min(int(math.floor((fy - y0) / cell)), ny - 1)
+            ix, iy = column_of(fx, fy, cell, x0, y0, nx, ny)
             cnt = 0
             for t in range(offx.shape[0]):
                 if cnt >= k or _beyond(offx[t], offy[t], cell, margin, bound):
                     break
-                p, b, zmax = _window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
+                p, b, zmax = window(ix + offx[t], iy + offy[t], fx, fy, fz, bound, margin, cell, start, zs, x0, y0, nx, ny)
                 while p < b and np.float64(zs[p]) <= zmax and cnt < k:
                     if p != me:
                         ex = xs[p] - qx
@@ -541,9 +431,8 @@ def _grid(data: np.ndarray, radius: float, steps: int = CELLS_PER_RADIUS):
         steps = max(1, math.floor(float(radius) / wide))
         cell = max(wide, float(radius) / steps)
     offx, offy = _offsets(steps)
-    nx = int(math.floor((x1 - x0) / cell)) + 1
-    ny = int(math.floor((y1 - y0) / cell)) + 1
-    return (cell, offx, offy, *_build(data, cell, x0, y0, nx, ny), x0, y0, nx, ny)
+    nx, ny = grid_shape(x0, y0, x1, y1, cell)
+    return (cell, offx, offy, *build(data, cell, x0, y0, nx, ny), x0, y0, nx, ny)
 
 
 @njit(parallel=True, cache=True)
