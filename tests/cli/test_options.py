@@ -10,8 +10,10 @@ import typer
 from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
-from fgcloud.cli.options import Batch
-from fgcloud.runner.stages import RUN_OPTIONS, STAGES
+from fgcloud.cli.options import BUNDLE_NAMES, Batch
+from fgcloud.cli.run import stage_params
+from fgcloud.errors import OptionError
+from fgcloud.runner.stages import STAGES
 from tests.conftest import FIXTURES
 
 runner = CliRunner()
@@ -26,8 +28,29 @@ def records(command: str) -> dict:
     return {p.name: p.get_help_record(ctx) for p in cmd.params}
 
 
-def test_the_bundle_is_the_run_options():
-    assert set(BUNDLE) == set(RUN_OPTIONS)
+def test_the_run_options_are_the_bundle_and_pipeline_wherever_they_are_listed(tmp_path):
+    """One list, three readers: run's parser (its --help), the stages' refusal of a run option, the error that
+    names the run options. Each is read here on its own terms and compared with the bundle's fields."""
+    assert list(BUNDLE_NAMES) == BUNDLE
+    run = COMMANDS["run"]
+    assert sorted(p.name for p in run.params) == sorted([*BUNDLE, "pipeline"])
+    for name in STAGES:  # a stage refuses exactly the run options it has, after its name
+        for param in COMMANDS[name].params:
+            if not param.opts[0].startswith("-"):
+                continue
+            option = param.opts[0]
+            args = [option] if param.is_flag else [option, "1"]
+            if param.name in BUNDLE:
+                with pytest.raises(OptionError, match="a run option"):
+                    stage_params(name, args, COMMANDS)
+            else:
+                try:
+                    stage_params(name, args, COMMANDS)
+                except OptionError as exc:
+                    assert "a run option" not in str(exc), (name, option)
+    res = runner.invoke(app, ["run", str(FIXTURES / "warsaw_small.las"), "-o", str(tmp_path / "o.las"), "--nope"])
+    listed = res.stderr.split("not a run option (", 1)[1].split(")", 1)[0].split(", ")
+    assert listed == [min(p.opts, key=len) for p in run.params if p.opts[0].startswith("-")]
 
 
 @pytest.mark.parametrize("command", ["filter", "sample", "ground", "segment", "translate"])
@@ -50,15 +73,6 @@ def test_run_help_lists_the_stages_and_the_run_options():
     for param in COMMANDS["run"].params:
         assert param.opts[0] in res.output, param.name
     assert "``" not in res.output and "[[stage]]" in res.output
-
-
-def test_a_wrong_run_option_lists_what_run_help_does(tmp_path):
-    res = runner.invoke(app, ["run", str(FIXTURES / "warsaw_small.las"), "-o", str(tmp_path / "o.las"), "--sigma",
-                              "3", "filter"])
-    assert res.exit_code == 2
-    listed = res.stderr.split("not a run option (", 1)[1].split(")", 1)[0].split(", ")
-    run = COMMANDS["run"]
-    assert listed == [min(p.opts, key=len) for p in run.params if p.opts[0].startswith("-")]
 
 
 def test_run_takes_help_where_click_did(tmp_path):

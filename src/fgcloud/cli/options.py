@@ -127,8 +127,11 @@ class Batch:
         return execute(command, stage_args, self.options(), single, TERMINAL)
 
 
-#: the bundle's options, by name (``taken`` is not one)
+#: the bundle's options (``taken`` is not one)
 BUNDLE = tuple(f for f in dataclasses.fields(Batch) if f.name != "taken")
+#: their parameter names: the one list of ``fgcloud run``'s own options (with its ``--pipeline``), which a stage of
+#: the run may not take (cli/run.py)
+BUNDLE_NAMES = tuple(f.name for f in BUNDLE)
 
 
 def batch_command(*, tile_points: bool = True, last: tuple[str, ...] = ()):

@@ -21,7 +21,7 @@ import typer.core
 
 from fgcloud.cli.aliases import old_spellings
 from fgcloud.cli.errors import cli_errors, one_line_errors
-from fgcloud.cli.options import Batch, batch_command
+from fgcloud.cli.options import BUNDLE_NAMES, Batch, batch_command
 from fgcloud.cli.progress import say
 from fgcloud.cli.segment import refused
 from fgcloud.errors import ImplausibleLabels, OptionError
@@ -132,21 +132,20 @@ def run_options(params, head: list[str]) -> dict:
                 raise OptionError(f"{name} must be an integer (got {value!r})") from None
         elif isinstance(kind, type) and issubclass(kind, Enum) and value not in [c.value for c in kind]:
             raise OptionError(f"{name} must be {' or '.join(c.value for c in kind)} (got {value!r})")
-    defaults = {p.name: p.default for p in params}
-    check_ranges("run", {name: given.get(name, defaults[name]) for name in ("tile_points", "retries")})
+    check_ranges("run", {**{p.name: p.default for p in params}, **given})
     return {"inputs": inputs, **given}
 
 
 def stage_params(name: str, args: list[str], commands: dict) -> dict:
     """``args`` parsed by command ``name``'s own parser (``commands``: the app's, by name; inputs and -o are
     the run's)."""
-    from fgcloud.runner.stages import COMMAND_ONLY, RUN_OPTIONS
+    from fgcloud.runner.stages import COMMAND_ONLY
 
     command = commands[name]
     for a in args:
         key = a.partition("=")[0]
         for param in command.params:
-            if param.name in RUN_OPTIONS and key in param.opts + param.secondary_opts:
+            if param.name in BUNDLE_NAMES and key in param.opts + param.secondary_opts:
                 raise OptionError(f"{name} {key}: a run option: give it before the first stage")
     try:
         ctx = command.make_context(name, ["-", "-o", "-", *args])

@@ -117,6 +117,3 @@ COMMAND_ONLY = {("segment", "preview"): "a stage of fgcloud run draws no preview
                                         "output after it",
                 ("ground", "dtm"): "a stage of fgcloud run writes no GeoTIFF: run fgcloud raster --kind dtm on the "
                                    "input"}
-#: options of a standalone command that belong to the whole run in ``fgcloud run``
-RUN_OPTIONS = ("inputs", "output", "force", "tmp_dir", "report", "quiet", "tile_points", "catalog", "resume",
-               "executor", "scheduler", "retries", "bounds", "polygon")
