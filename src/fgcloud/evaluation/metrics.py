@@ -1,16 +1,23 @@
 """Confusion matrix, overall accuracy and IoU; evaluating a model on labelled files.
 
-``evaluate_clouds`` runs the files through the same tiled inference path as ``segment``
-(``TiledCloud`` + ``predict_tiles``) and compares with the files' ASPRS classes mapped through the
-model's class map; points whose code the map ignores do not count.
+``ScoreStage`` is a scoring stage of the runner (``runner.pipeline``) with no point output: the network's tiles
+as ``segment`` runs them (``predict_tiles``) in ``run``, each point's class in a disk-backed column, then the
+points streamed in order through ``apply``, which compares them with the file's own classes mapped through the
+model's class map (points whose code the map ignores do not count). So a file's memory is bounded as every
+command's is. ``evaluate_clouds`` runs it over each file on its own.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from fgcloud.classes import ClassMap
+from fgcloud.columns import scatter
 from fgcloud.errors import FgcloudError
+from fgcloud.inference.predict import Predictor, predict_tiles
+from fgcloud.runner.pipeline import PipelineOptions, Stage, StageContext, StageReport, run_stage
 
 
 def confusion(truth: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
@@ -38,6 +45,71 @@ def scores(cm: np.ndarray, names: tuple[str, ...] | list[str]) -> dict:
             "per_class": per_class, "confusion": cm.tolist(), "classes": list(names), "points": int(total)}
 
 
+@dataclass
+class ScoreReport(StageReport):
+    """One file's scores (``scores``) with its name, class codes and surface density."""
+
+    file: str = ""
+    source: str = "asprs"
+    density: float = 0.0
+    cm: np.ndarray | None = None  # (n, n) int64, the file's confusion matrix
+    names: tuple[str, ...] = field(default_factory=tuple)
+
+    def stage_dict(self) -> dict:
+        return {"file": self.file, "source": self.source, "density": self.density, **scores(self.cm, self.names)}
+
+
+class ScoreStage(Stage):
+    """The model's classes against a file's own, as a stage that writes no points.
+
+    ``predictor`` is shared by the files of one evaluation (``inference.predict.Predictor``, the network and the
+    checkpoint's forest); ``source`` names the file's class codes (``fgcloud.classes.SOURCE_CODES``); ``halo``
+    the metres of context of every tile, as ``segment --halo``.
+    """
+
+    name = "evaluate"
+
+    def __init__(self, predictor: Predictor, source: str = "asprs", *, halo: float = 10.0, workers: int = 1) -> None:
+        self.predictor = predictor
+        self.halo_m = halo
+        self.workers = workers
+        names = tuple(predictor.class_map.names)
+        self.cmap = predictor.class_map.for_source(source)
+        self.rep = ScoreReport(source=source, cm=np.zeros((len(names), len(names)), np.int64), names=names)
+
+    def halo(self) -> float | None:
+        return self.halo_m
+
+    def max_halo(self, density: float) -> float | None:
+        return self.halo_m
+
+    def setup(self, ctx: StageContext) -> None:
+        self.predictor.attach(ctx.tiled)
+        self.rep.file = ", ".join(c.name for c in ctx.tiled.clouds)
+        self.rep.density = ctx.tiled.surface_density()
+
+    def run(self, ctx: StageContext) -> None:
+        n = len(self.rep.names)
+        # one byte a point, on disk in the run's work folder: a file larger than memory is scored too
+        dtype = np.uint8 if n < 255 else np.uint16
+        self.unpredicted = np.iinfo(dtype).max
+        self.pred = ctx.columns.add("evaluate_pred", dtype, fill=self.unpredicted)
+        for index, probs in predict_tiles(self.predictor, ctx.tiled.tiles, workers=self.workers):
+            scatter(index, (self.pred, probs.argmax(axis=1)))
+            ctx.columns.release()
+
+    def apply(self, start: int, records, header):
+        part = np.asarray(self.pred[start : start + len(records)], dtype=np.int64)
+        missed = int((part == self.unpredicted).sum())
+        if missed:  # a point no tile predicted must not score as class 0
+            raise FgcloudError(f"{self.rep.file}: internal error: {missed} points were not predicted; please report it")
+        self.rep.cm += confusion(self.cmap.to_model(np.asarray(records.classification)), part, len(self.rep.names))
+        return records
+
+    def report(self) -> dict:
+        return {"stage": self.name, **self.rep.stage_dict()}
+
+
 def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground: dict | None = None,
                     tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1,
                     forest=None) -> dict:
@@ -46,37 +118,16 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
 
     ``sources`` names each file's class codes (``fgcloud.classes.SOURCE_CODES``; default asprs);
     ``ground`` the model's SMRF parameters (feature sets with the height above the DTM); ``forest`` the
-    checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does.
+    checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does. Each file is a run of
+    ``ScoreStage`` over the runner, with no point output.
     """
-    from fgcloud.inference.predict import Predictor, predict_tiles
-    from fgcloud.tiling.tiled import TiledCloud
-    from fgcloud.workdir import WorkFolder
-
     n = len(class_map.names)
     cm = np.zeros((n, n), dtype=np.int64)
     predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest)
     files = []
     for i, cloud in enumerate(clouds):
-        source = sources[i] if sources else "asprs"
-        cmap = class_map.for_source(source)
-        with WorkFolder() as folder, TiledCloud.build([cloud], folder, tile_points=tile_points, halo=halo) as tiled:
-            predictor.attach(tiled)
-            # one byte a point, on disk in the run's work folder: a file larger than memory is scored too
-            dtype = np.uint8 if n < 255 else np.uint16
-            unpredicted = np.iinfo(dtype).max
-            pred = np.lib.format.open_memmap(folder / "pred.npy", mode="w+", dtype=dtype, shape=(max(tiled.n_points, 1),))
-            pred[:] = unpredicted
-            for index, probs in predict_tiles(predictor, tiled.tiles, workers=workers):
-                pred[index] = probs.argmax(axis=1)
-            file_cm = np.zeros((n, n), dtype=np.int64)
-            for start, records in (tiled.stores[0].chunks(1 << 20) if tiled.n_points else ()):
-                part = np.asarray(pred[start : start + len(records)], dtype=np.int64)
-                if (part == unpredicted).any():  # a point no tile predicted must not score as class 0
-                    raise FgcloudError(f"{cloud.name}: internal error: {int((part == unpredicted).sum())} points "
-                                       "were not predicted; please report it")
-                file_cm += confusion(cmap.to_model(np.asarray(records.classification)), part, n)
-            del pred
-            cm += file_cm
-            files.append({"file": cloud.name, "source": source, "density": tiled.surface_density(),
-                          **scores(file_cm, class_map.names)})
+        stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers)
+        run_stage(stage, [cloud], None, PipelineOptions(tile_points=tile_points))
+        cm += stage.rep.cm
+        files.append(stage.rep.stage_dict())
     return {**scores(cm, class_map.names), "files": files}

@@ -1,7 +1,8 @@
 """The one workflow every command runs: decode once, tile once, run the stages, write once.
 
-A command (``fgcloud filter``, ``sample``, ``ground``, ``segment``, ``translate``: ``run_stage``) or a
-chain of them (``fgcloud run IN -o OUT filter ... segment ...``) is a list of :class:`Stage`. ``run_pipeline``:
+A command (``fgcloud filter``, ``sample``, ``ground``, ``segment``, ``translate``, and ``evaluate`` with no point
+output: ``run_stage``) or a chain of them (``fgcloud run IN -o OUT filter ... segment ...``) is a list of
+:class:`Stage`. ``run_pipeline``:
 
 1. checks every output (``Run``), opens a locked work folder;
 2. decodes the inputs once (``TiledCloud.decode``: record cache, histograms);
@@ -195,13 +196,15 @@ def segments(stages: Sequence[Stage]) -> list[list[Stage]]:
     return [s for s in out if s]
 
 
-def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage], options: PipelineOptions,
+def run_pipeline(clouds: list[PointCloud], output: str | None, stages: Sequence[Stage], options: PipelineOptions,
                  progress: Progress | None = None,
                  finish: Callable[[PipelineReport], dict] | None = None,
                  context: Callable[[np.ndarray], list[np.ndarray]] | None = None,
                  context_margin: float = 0.0) -> PipelineReport:
     """Run ``stages`` over ``clouds`` (one cloud; one output per input, or one for all with
-    ``options.merge``) into ``output``.
+    ``options.merge``) into ``output``; with ``output`` None, into no point file: the points still stream through
+    every stage's ``apply`` (a scoring stage, ``fgcloud evaluate``, counts them there) and nothing is written but
+    the report.
 
     ``finish`` turns the pipeline's report into the JSON report written with the outputs (a
     standalone command keeps its own report's keys); by default ``PipelineReport.to_dict``.
@@ -215,8 +218,10 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
         check_mergeable(clouds)
         if any(s.side_targets(clouds[:1]) for s in stages):
             raise OptionError("--rejected with --catalog merge: give one output per input (--catalog per-file)")
-    targets = output_targets(clouds, output, options.merge)
+    targets = [] if output is None else output_targets(clouds, output, options.merge)
     side = [(i, s.side_targets(clouds)) for i, s in enumerate(stages) if s.side_targets(clouds)]
+    if output is None and side:
+        raise OptionError("a second output (--rejected) needs a point output (-o)")
     all_targets = targets + [t for _, ts in side for t in ts]
     for t in all_targets:
         check_suffix(t)
@@ -242,7 +247,7 @@ def run_pipeline(clouds: list[PointCloud], output: str, stages: Sequence[Stage],
     return report
 
 
-def run_stage(stage: Stage, clouds: list[PointCloud], output: str, options: PipelineOptions,
+def run_stage(stage: Stage, clouds: list[PointCloud], output: str | None, options: PipelineOptions,
               progress: Progress | None = None) -> PipelineReport:
     """``stage`` as its own command: the pipeline over it alone, with the stage's report (``stage.rep``,
     final once the pipeline has asked for ``stage.report()``) as the JSON written with the outputs."""
@@ -296,8 +301,11 @@ def _run_segment(clouds: list[PointCloud], part: list[Stage], targets: list[str]
             per_stage.append(stage.header(c, dims))
         headers.append(per_stage)
     t = time.perf_counter()
-    if targets is not None:
+    if targets:
         _write(tiled, part, headers, targets, side, stages, job, options, progress, report, ctx.columns)
+        nxt = clouds
+    elif targets is not None:  # the last segment of a run with no point output
+        _stream(tiled, part, headers, options, report, ctx.columns)
         nxt = clouds
     else:
         nxt = _materialize(tiled, part, headers, side, stages, job, options, workdir, number, ctx.columns)
@@ -347,6 +355,14 @@ def _write(tiled: TiledCloud, part, headers, targets, side, stages, job: Run, op
             columns.release()
             if progress:
                 progress("write", len(records))
+
+
+def _stream(tiled: TiledCloud, part, headers, options, report, columns: PointColumns) -> None:
+    """The points through every stage of the segment, in order, as ``_write`` sends them, into no file."""
+    for k, store in enumerate(tiled.stores):
+        for start, records in store.chunks(options.chunk_points):
+            report.points_out += len(_chunk(part, int(tiled.offsets[k]) + start, records, headers[k], {}, k))
+            columns.release()
 
 
 def _materialize(tiled: TiledCloud, part, headers, side, stages, job: Run, options, workdir: Path,
