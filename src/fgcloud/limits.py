@@ -91,7 +91,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "run": {"tile_points": TILE_POINTS, "retries": RETRIES},
     "benchmark": {"repeat": Range(1, 1000, unit="runs"), "points": Range(1, 10**10, unit="points"),
                   "threads": Range(0, 1024), "tile_points": TILE_POINTS},
-    "evaluate": {"tile_points": TILE_POINTS},
+    "evaluate": {"tile_points": TILE_POINTS, "forest_weight": Range(0, 1)},
     "preview": {"size": Range(16, 16384, unit="pixels")},
     "raster": {"resolution": Range(0, METRES, open_lo=True, unit="metres"), "cell": Range(0, 1000, open_lo=True,
                unit="metres"), "slope": Range(0, 100, unit="(rise over run)"), "window": Range(0, 1000, unit="metres")},

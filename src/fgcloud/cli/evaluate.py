@@ -60,7 +60,7 @@ def evaluate_cmd(
     from fgcloud.limits import check as check_ranges
     from fgcloud.models.pretrained import resolve_weights
 
-    check_ranges("evaluate", {"tile_points": tile_points})
+    check_ranges("evaluate", {"tile_points": tile_points, "forest_weight": forest_weight})
     crop = parse_crop(bounds, polygon)
     files = expand_inputs(files)  # folders and quoted globs, as every command takes them
     check_plot(plot, files, force)
