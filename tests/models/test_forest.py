@@ -251,3 +251,21 @@ def test_an_onnx_export_carries_the_forest(tmp_path, tiny_weights, sample_featur
 
     assert json.loads((tmp_path / "onnx.json").read_text())["forest"]["trees"] == 6
     assert (classes_of(outs["pt"]) == classes_of(outs["onnx"])).mean() > 0.999
+
+
+def test_the_provenance_names_the_forests_share(tmp_path, tiny_weights, sample_features):
+    """The output file says how it was labelled: the forest's share as run (0 when --forest-weight 0 dropped it),
+    nothing for a network-only checkpoint."""
+    from fgcloud.io.provenance import find
+
+    model, cmap, _ = load_model(tiny_weights)
+    both = tmp_path / "both.pt"
+    save_checkpoint(both, model, cmap, {}, extra={"forest": small_forest(sample_features).to_state()})
+    seen = {}
+    for name, weights, extra in (("net", tiny_weights, []), ("both", both, []), ("w0", both, ["--forest-weight", "0"]),
+                                 ("w1", both, ["--forest-weight", "1"])):
+        out = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(weights), *extra])
+        assert res.exit_code in (0, 3), res.output
+        seen[name] = find(laspy.read(out).vlrs).get("forest_weight")
+    assert seen == {"net": None, "both": 0.5, "w0": 0.0, "w1": 1.0}

@@ -8,7 +8,8 @@ pipeline carry none):
 - one VLR, user id ``fgcloud``, record id 1, holding UTF-8 JSON::
 
       {"software": "fgcloud", "version": "0.1.0", "command": "fgcloud segment a.laz -o b.laz",
-       "model": "fgnet-v0-multi", "weights_sha256": "…",  # only when segment ran
+       "model": "fgnet-v0-multi-rf", "weights_sha256": "…",  # only when segment ran
+       "forest_weight": 0.5,  # when the checkpoint's forest ran (0: --forest-weight 0 dropped it)
        "history": [ … the same keys for each earlier fgcloud step … ]}
 
   An input written by fgcloud has its fgcloud VLR replaced by the new one, the old steps kept in
@@ -98,6 +99,11 @@ def _models() -> dict:
         out = {"model": stage.run_opts.weights or Path(stage.weights).stem}
         with contextlib.suppress(OSError):
             out["weights_sha256"] = sha256_of(stage.weights)
+        # the checkpoint forest's share as run (models.forest): 0 when --forest-weight 0 dropped it
+        forest = getattr(getattr(stage, "_predictor", None), "forest", None)
+        asked = getattr(stage.run_opts, "forest_weight", None)
+        if forest is not None or asked == 0:
+            out["forest_weight"] = float(forest.weight) if forest is not None else 0.0
         return out
     return {}
 
