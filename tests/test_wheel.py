@@ -19,7 +19,16 @@ def run(*args, **kw) -> subprocess.CompletedProcess:
 
 
 def test_wheel_installs_and_segments_without_the_checkout(tmp_path):
-    res = run(sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", tmp_path / "dist", REPO)
+    # setuptools leaves build/lib/fgcloud in the checkout: a stale copy of the package that later runs picked up
+    # (a Dask test's workers hung on it); a build/ this test made goes again
+    made_build = not (REPO / "build").exists()
+    try:
+        res = run(sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", tmp_path / "dist", REPO)
+    finally:
+        if made_build:
+            import shutil
+
+            shutil.rmtree(REPO / "build", ignore_errors=True)
     if res.returncode != 0 and "Could not" in res.stderr:
         pytest.skip(f"cannot build a wheel here (no build backend from the registry): {res.stderr.splitlines()[-1]}")
     assert res.returncode == 0, res.stderr
@@ -27,7 +36,7 @@ def test_wheel_installs_and_segments_without_the_checkout(tmp_path):
     import zipfile
 
     names = zipfile.ZipFile(wheel).namelist()
-    for name in ("fgnet-v0-ign-dtm", "fgnet-v0-ign", "fgnet-v0-multi"):  # every shipped model and its export
+    for name in ("fgnet-v0-ign-dtm", "fgnet-v0-ign", "fgnet-v0-multi", "fgnet-v0-multi-rf"):  # every shipped model
         assert f"fgcloud/weights/{name}.pt" in names and f"fgcloud/weights/{name}.onnx" in names
     assert not any(n.startswith("tests/") for n in names)
     venv = tmp_path / "venv"
