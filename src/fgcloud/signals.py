@@ -93,6 +93,26 @@ def native_section():
         _raise(signum)
 
 
+@contextlib.contextmanager
+def temp_file(folder, prefix: str, suffix: str = ".part"):
+    """``(fd, name)`` of a new ``mkstemp`` file in ``folder``, removed if the block raises, a stop signal
+    included. A signal that comes while the file is being made waits until its name is known: raised
+    between ``mkstemp``'s open and its return, it left the file behind."""
+    import os
+    import tempfile
+
+    name = None
+    try:
+        with native_section():
+            fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
+        yield fd, name
+    except BaseException:
+        if name is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(name)
+        raise
+
+
 def cancelled() -> bool:
     """True once a stop signal has come (the run is stopping): long native work on any thread looks at
     it between blocks and takes no new one."""

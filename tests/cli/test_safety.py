@@ -521,6 +521,32 @@ def test_file_truncated_while_read_in_place_is_an_error(tmp_path):
         list(store.chunks(1000))
 
 
+def test_ctrl_c_through_an_exec_leaves_no_kill_flag(monkeypatch):
+    """A Ctrl-C that lands while a library runs ``exec`` of a string (scipy imports numpy's names that way: met by
+    the random-moments test below, 4 runs in 30) sets CPython's "unhandled KeyboardInterrupt" flag even though
+    fgcloud handles it; the run printed its line, then the interpreter killed itself with SIGINT (exit -2, which a
+    shell reads as "killed", not 130). The one-line exit now clears the flag."""
+    import ctypes
+
+    from fgcloud.cli import app as cli_app
+
+    try:
+        flag = ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt")
+    except (ValueError, AttributeError):
+        pytest.skip("this Python does not export _Py_UnhandledKeyboardInterrupt (CPython 3.11 does)")
+    monkeypatch.setattr(cli_app, "_done", lambda: None)  # leave this process's signal handlers alone
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            exec("raise KeyboardInterrupt")
+        assert flag.value == 1  # what the interpreter would act on at exit
+        with pytest.raises(SystemExit) as ended:
+            cli_app._interrupted(signal.SIGINT, "Ctrl-C")
+        cleared = flag.value == 0
+    finally:
+        exec("pass")  # this test process must not end by SIGINT either, whatever the outcome
+    assert ended.value.code == 130 and cleared
+
+
 @pytest.mark.slow
 def test_signals_at_random_moments_never_crash(tmp_path):
     """Ctrl-C at 25 random moments of a filter run (decoding, the numba kernels, writing) or just after it."""

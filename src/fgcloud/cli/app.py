@@ -170,6 +170,10 @@ def _interrupted(signum: int, name: str) -> None:
                                                   "it, each whole and in the output folder's manifest (--resume "
                                                   "goes on from there)" if done else "no output was written"))
     _done()
+    # A KeyboardInterrupt that went through ``exec`` of a string (scipy's array_api_compat imports numpy that way)
+    # sets CPython's "unhandled KeyboardInterrupt" flag, even when it is handled further up, and the interpreter
+    # then ends by killing itself with SIGINT (exit -2, not 130). Each ``exec`` of a string starts by clearing it.
+    exec("pass")  # noqa: S102 - a constant: no code from outside
     sys.exit(128 + signum)
 
 

@@ -298,11 +298,11 @@ def export_model(weights: str, fmt: str, dest: str, force: bool = False) -> dict
     ``fgcloud.models.export.TileNetwork``: one prepared tile of any size -> per-point logits.
     """
     import os
-    import tempfile
 
     from fgcloud.io.writer import _umask, check_target
     from fgcloud.models.export import export_onnx_bytes, export_torchscript_bytes, metadata
     from fgcloud.models.weights import load_model
+    from fgcloud.signals import temp_file
 
     if fmt not in EXPORT_SUFFIXES:
         raise OptionError(f"--format must be {' or '.join(EXPORT_SUFFIXES)} (got {fmt!r})")
@@ -323,13 +323,9 @@ def export_model(weights: str, fmt: str, dest: str, force: bool = False) -> dict
     t = time.perf_counter()
     data = export_onnx_bytes(model, meta) if fmt == "onnx" else export_torchscript_bytes(model, meta)
     seconds = time.perf_counter() - t
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
-    try:
+    with temp_file(target.parent, f".{target.name}.") as (fd, tmp):  # removed if the export fails or is stopped
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.chmod(tmp, 0o666 & ~_umask())  # as any new file, not mkstemp's 0600
         os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return {"format": fmt, "file": str(target), "bytes": len(data), "seconds": seconds, "metadata": meta}

@@ -253,12 +253,15 @@ def _probe(folder: Path, label: str) -> None:
     broke "all outputs or none"."""
     import tempfile
 
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".fgcloud-", suffix=".part", dir=folder)
-    except OSError as exc:
-        raise OutputError(f"{label}: cannot write in folder {folder}: {exc.strerror or exc}") from None
-    os.close(fd)
-    os.unlink(probe)
+    from fgcloud.signals import native_section
+
+    with native_section():  # a stop signal waits until the probe is gone
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".fgcloud-", suffix=".part", dir=folder)
+        except OSError as exc:
+            raise OutputError(f"{label}: cannot write in folder {folder}: {exc.strerror or exc}") from None
+        os.close(fd)
+        os.unlink(probe)
 
 
 def check_distinct(targets: Sequence[str | Path | None]) -> None:
@@ -348,30 +351,37 @@ class OutputSet:
         self._pending: list[_Pending] = []
         self._reclaimed: set[str] = set()
 
-    def _temp(self, target: str) -> tuple[Path, BinaryIO]:
+    def _temp(self, target: str) -> _Pending:
+        """A temporary file for ``target``, already in ``_pending`` (where ``__exit__`` removes it). A stop
+        signal that arrives while it is made waits until it is listed: raised between ``mkstemp`` and the
+        listing, it left a ``.part`` file behind (seen once in the signal tests)."""
+        from fgcloud.signals import native_section
+
         folder = None if target == STDIO else str(Path(target).absolute().parent)
         if folder is not None and folder not in self._reclaimed:
             reclaim_stale_parts(folder)
             self._reclaimed.add(folder)
-        fd, name = tempfile.mkstemp(prefix=PART_PREFIX, suffix=PART_SUFFIX, dir=folder)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            mode = 0o666 & ~_umask()  # mkstemp makes 0600 files; outputs get the usual mode...
-            if target != STDIO and self.force and os.path.exists(target):
-                mode = stat.S_IMODE(os.stat(target).st_mode)  # ...or that of the file they replace
-            os.fchmod(fd, mode)
-            return Path(name), os.fdopen(fd, "w+b")
-        except BaseException:
-            os.close(fd)
-            os.unlink(name)
-            raise
+        with native_section():
+            fd, name = tempfile.mkstemp(prefix=PART_PREFIX, suffix=PART_SUFFIX, dir=folder)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # before a run beside this one may reclaim it
+                file = os.fdopen(fd, "w+b")
+            except BaseException:
+                os.close(fd)
+                os.unlink(name)
+                raise
+            item = _Pending(target, Path(name), file, None)
+            self._pending.append(item)
+        mode = 0o666 & ~_umask()  # mkstemp makes 0600 files; outputs get the usual mode...
+        if target != STDIO and self.force and os.path.exists(target):
+            mode = stat.S_IMODE(os.stat(target).st_mode)  # ...or that of the file they replace
+        os.fchmod(file.fileno(), mode)
+        return item
 
     def open(self, target: str | Path, out: OutputHeader, fmt: str) -> PointSink:
-        tmp, dest = self._temp(str(target))
-        item = _Pending(str(target), tmp, dest, None)
-        self._pending.append(item)
+        item = self._temp(str(target))
         try:
-            item.sink = open_sink(dest, stamp(out), fmt)  # provenance: what wrote it (io/provenance.py)
+            item.sink = open_sink(item.file, stamp(out), fmt)  # provenance: what wrote it (io/provenance.py)
         except OutputError as exc:  # a format that cannot hold these points (COPC and waveforms): name the file
             raise OutputError(f"{target}: {exc}") from None
         return item.sink
@@ -382,9 +392,7 @@ class OutputSet:
 
     def add_bytes(self, target: str | Path, data: bytes) -> None:
         """A whole output given as bytes (a report, a PNG preview), committed with the others."""
-        tmp, dest = self._temp(str(target))
-        self._pending.append(_Pending(str(target), tmp, dest, None))
-        dest.write(data)
+        self._temp(str(target)).file.write(data)
 
     def __enter__(self) -> OutputSet:
         return self
@@ -400,12 +408,15 @@ class OutputSet:
                         os.fsync(item.file.fileno())
                 self._commit()
         finally:
-            for item in self._pending:
-                discard = getattr(item.sink, "discard", None)
-                if discard is not None:  # a sink's own work files (COPC's spool), on success or failure
-                    discard()
-                item.file.close()
-                item.tmp.unlink(missing_ok=True)
+            from fgcloud.signals import native_section
+
+            with native_section():  # a second stop signal waits until every temporary file is gone
+                for item in self._pending:
+                    discard = getattr(item.sink, "discard", None)
+                    if discard is not None:  # a sink's own work files (COPC's spool), on success or failure
+                        discard()
+                    item.file.close()
+                    item.tmp.unlink(missing_ok=True)
 
     def _commit(self) -> None:
         from fgcloud.signals import finishing

@@ -31,7 +31,8 @@ def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, o
     """
     import json
     import os
-    import tempfile
+
+    from fgcloud.signals import temp_file
 
     # plain data only, so that weights_only loading accepts it (tuples become lists)
     meta = json.loads(json.dumps(meta, default=str))
@@ -41,14 +42,10 @@ def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, o
         state["optimizer"] = optimizer.state_dict()
     state.update(extra or {})
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    try:
+    with temp_file(path.parent, f".{path.name}.") as (fd, tmp):  # removed if saving fails or is stopped
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_checkpoint(path: str | Path) -> dict:

@@ -213,15 +213,15 @@ class Manifest:
         now = time.perf_counter()
         if due_only and now - self._written_at < max(1.0, 10 * self._write_seconds):
             return
-        import tempfile
+        from fgcloud.signals import temp_file
 
-        fd, tmp = tempfile.mkstemp(prefix=".fgcloud-", suffix=".part", dir=self.folder)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.fchmod(fd, 0o666 & ~mask)
-        with os.fdopen(fd, "w") as f:
-            f.write(strict_json({"options": self.options, "files": self.files, "pending": self.pending}))
-        os.replace(tmp, self.folder / MANIFEST)
+        with temp_file(self.folder, ".fgcloud-") as (fd, tmp):  # a stop signal here leaves no .part file
+            mask = os.umask(0)
+            os.umask(mask)
+            os.fchmod(fd, 0o666 & ~mask)
+            with os.fdopen(fd, "w") as f:
+                f.write(strict_json({"options": self.options, "files": self.files, "pending": self.pending}))
+            os.replace(tmp, self.folder / MANIFEST)
         self._written_at = time.perf_counter()
         self._write_seconds = self._written_at - now
 
