@@ -6,7 +6,8 @@ For each fold that ``benchmarks/loco.py`` finished (``benchmarks/results/loco.js
 network's own inputs) fitted on the fold's training files. Every held-out file is scored three ways from one
 pass of ``fgcloud``'s inference path: **N** the network alone (it must reproduce loco.json's network score),
 **F** the forest alone, **E** the mean of the two (``Forest.weight`` 0.5) — what ``segment`` writes with a
-checkpoint that holds a forest. Beside them, loco.json's forest (``rf_baseline.py``'s), the floor.
+checkpoint that holds a forest; **G** the agreement gate (``models.forest.gated_weight``, per tile: the rule
+written before it ran is in docs/model-selection.md, "The agreement gate"). Beside them, loco.json's forest (``rf_baseline.py``'s), the floor.
 
     nice -n 5 python benchmarks/loco_forest.py --json benchmarks/results/loco_forest.json
 
@@ -34,10 +35,11 @@ from transfer import file_scores  # noqa: E402
 from fgcloud.evaluation.metrics import confusion  # noqa: E402
 from fgcloud.inference.predict import Predictor, predict_tiles  # noqa: E402
 from fgcloud.io import open_cloud  # noqa: E402
+from fgcloud.models.forest import gated_weight  # noqa: E402
 from fgcloud.training.forest import file_features, fit_forest  # noqa: E402
 from fgcloud.training.trainer import load_config  # noqa: E402
 
-CANDIDATES = ("N", "F", "E")
+CANDIDATES = ("N", "F", "E", "G")
 
 
 class BothPredictor(Predictor):
@@ -72,14 +74,18 @@ def score_file(predictor: Predictor, row: dict, names, folder: Path) -> dict:
         predictor.attach(tiled)
         both = np.zeros((tiled.n_points, 2 * n), np.float32)
         seen = np.zeros(tiled.n_points, bool)
+        gate = np.zeros(tiled.n_points, np.float32)  # G: the forest's share of each point's tile
         for index, probs in predict_tiles(predictor, tiled.tiles):
             both[index] = probs
             seen[index] = True
+            gate[index] = gated_weight(probs[:, :n], probs[:, n:], predictor.forest.weight)
         truth = np.concatenate([cmap.to_model(np.asarray(r.classification)) for _, r in tiled.stores[0].chunks(1 << 20)])
     assert seen.all(), f"{row['rel']}: points not predicted"
     w = predictor.forest.weight
-    preds = {"N": both[:, :n].argmax(1), "F": both[:, n:].argmax(1), "E": ((1 - w) * both[:, :n] + w * both[:, n:]).argmax(1)}
-    out = {"file": row["rel"]}
+    g = gate[:, None]
+    preds = {"N": both[:, :n].argmax(1), "F": both[:, n:].argmax(1), "E": ((1 - w) * both[:, :n] + w * both[:, n:]).argmax(1),
+             "G": ((1 - g) * both[:, :n] + g * both[:, n:]).argmax(1)}
+    out = {"file": row["rel"], "G_weight": float(gate.mean())}
     for c, p in preds.items():
         cm = confusion(truth, p, n)
         out[c] = file_scores(cm, names, two_class)["miou"]
@@ -121,7 +127,7 @@ def main() -> None:
                 s.update(table_network=table_net["miou"], table_forest=table_rf["miou"])
                 files.append(s)
                 print(f"  {c} {Path(r['rel']).name:50s} N {s['N']:.3f} (table {s['table_network']:.3f})  "
-                      f"F {s['F']:.3f}  E {s['E']:.3f}  forest(table) {s['table_forest']:.3f}", flush=True)
+                      f"F {s['F']:.3f}  E {s['E']:.3f}  G {s['G']:.3f} (w {s['G_weight']:.2f})  forest(table) {s['table_forest']:.3f}", flush=True)
             fold = {"files": files, "fit_seconds": round(t_fit, 1), "nodes": int(len(forest.feature))}
             for k in (*CANDIDATES, "table_network", "table_forest"):
                 fold[k] = float(np.mean([f[k] for f in files]))

@@ -29,10 +29,10 @@ def sample_features(tiny_weights):
     return file_features(str(SAMPLE), "ign", cmap, model.cfg, {})
 
 
-def small_forest(sample_features, weight=0.5, trees=6):
+def small_forest(sample_features, weight=0.5, trees=6, gate=False):
     x, y = sample_features
     return fit_forest([(x, y)], tuple(DEFAULT_CLASS_MAP.names), "v2", points=20_000, params={"n_estimators": trees},
-                      weight=weight)
+                      weight=weight, gate=gate)
 
 
 def test_arrays_give_scikit_learns_probabilities_on_real_features(sample_features):
@@ -269,3 +269,71 @@ def test_the_provenance_names_the_forests_share(tmp_path, tiny_weights, sample_f
         assert res.exit_code in (0, 3), res.output
         seen[name] = find(laspy.read(out).vlrs).get("forest_weight")
     assert seen == {"net": None, "both": 0.5, "w0": 0.0, "w1": 1.0}
+
+
+def test_the_gate_weighs_a_tile_by_how_much_the_two_models_agree():
+    """The forest keeps its share at 85% agreement or more, labels the tile alone at 65% or less, linear between
+    (docs/model-selection.md, "The agreement gate")."""
+    from fgcloud.models.forest import gated_weight
+
+    def tile(agree: float, n: int = 1000):
+        net = np.zeros((n, 5), np.float32)
+        net[:, 0] = 1
+        forest = net.copy()
+        forest[int(round(agree * n)):] = np.eye(5, dtype=np.float32)[2]
+        return net, forest
+
+    for agree, share in ((1.0, 0.5), (0.9, 0.5), (0.85, 0.5), (0.8, 0.625), (0.75, 0.75), (0.7, 0.875), (0.65, 1.0),
+                         (0.2, 1.0)):
+        assert gated_weight(*tile(agree), 0.5) == pytest.approx(share), agree
+    assert gated_weight(*tile(0.75), 0.2) == pytest.approx(0.6)  # from the share asked for, up to 1
+    assert gated_weight(np.zeros((0, 5)), np.zeros((0, 5)), 0.5) == 0.5
+
+
+def test_a_gated_forest_labels_a_tile_the_network_disagrees_on(tmp_path):
+    """The shipped network beside a forest fitted on the sample with ground and building swapped: the two disagree on
+    most points. With the gate the tile is the forest's (its labels, the report and the provenance say so); without
+    it the plain mean, where the network keeps the points it is surer of than the forest."""
+    import json
+
+    from fgcloud.io.provenance import find
+    from fgcloud.models.pretrained import resolve_weights
+
+    model, cmap, state = load_model(resolve_weights("fgnet-v0-multi"))
+    ground = (state.get("inputs") or {}).get("ground") or {}
+    x, y = file_features(str(SAMPLE), "ign", cmap, model.cfg, ground)
+    g, b = cmap.names.index("ground"), cmap.names.index("building")
+    swapped = np.where(y == g, b, np.where(y == b, g, y))
+    meta = {k: v for k, v in state.items() if k not in ("format", "model", "config", "class_map", "forest")}
+    outs, reports, forests = {}, {}, {}
+    for name, gate in (("gate", True), ("plain", False)):
+        forests[name] = fit_forest([(x, swapped)], tuple(cmap.names), "v3", points=20_000, params={"n_estimators": 6},
+                                   gate=gate)
+        weights = tmp_path / f"{name}.pt"
+        save_checkpoint(weights, model, cmap, meta, extra={"forest": forests[name].to_state()})
+        outs[name] = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(outs[name]), "--weights", str(weights),
+                                  "--keep-classes", "none", "--no-split-vegetation", "--report", str(tmp_path / f"{name}.json")])
+        assert res.exit_code in (0, 3), res.output
+        reports[name] = json.loads((tmp_path / f"{name}.json").read_text())["forest"]
+    forest_codes = cmap.to_asprs(forests["gate"].predict_proba(x).argmax(1))
+    assert reports["gate"]["gate"] and reports["gate"]["tiles_raised"] == reports["gate"]["tiles"] >= 1
+    assert reports["gate"]["mean_weight"] == 1.0 and reports["plain"]["gate"] is False
+    assert (classes_of(outs["gate"]) == forest_codes).mean() > 0.99
+    assert (classes_of(outs["plain"]) == forest_codes).mean() < 0.95  # the mean keeps the network's where it is surer
+    assert find(laspy.read(outs["gate"]).vlrs).get("forest_gate") is True
+    assert "forest_gate" not in find(laspy.read(outs["plain"]).vlrs)
+
+
+def test_the_shipped_default_has_its_gate_and_an_old_forest_has_none(tmp_path, tiny_weights, sample_features):
+    from fgcloud.models.pretrained import resolve_weights
+
+    shipped = resolve_weights(None)
+    assert forest_of(read_checkpoint(shipped), shipped).gate
+    model, cmap, _ = load_model(tiny_weights)
+    table = small_forest(sample_features).to_state()
+    del table["gate"]  # a forest saved before the gate (session 15)
+    assert Forest.from_state(table).gate is False
+    table["gate"] = "yes"
+    with pytest.raises(InputError, match="gate is a str"):
+        Forest.from_state(table)

@@ -85,7 +85,8 @@ def evaluate_cmd(
                               device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest)
         if res["points"]:
             warn(clouds, "evaluate")
-    res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight}
+    res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,
+                                                 "gate": forest.gate and 0 < forest.weight < 1}
     if res["points"] == 0:
         raise InputError(f"{', '.join(files)}: no labelled points: none of the files' classes is in the model's "
                          f"class map ({', '.join(str(c) for c in sorted(class_map.codes))})")

@@ -59,6 +59,8 @@ class Predictor:
     #: the checkpoint's forest (``models.forest.Forest``): each point's probabilities are then the mean of the
     #: network's and the forest's (the forest's share ``forest.weight``), None for the network alone
     forest: object | None = None
+    #: (points, the forest's share) of each tile the agreement gate weighed (``forest.gate``), for the report
+    gate_weights: list = field(default_factory=list)
 
     def attach(self, tiled, progress=None) -> float:
         """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
@@ -104,6 +106,17 @@ class Predictor:
             self.timings["forest"] = self.timings.get("forest", 0.0) + time.perf_counter() - t
         return prepared, len(core)
 
+    def gate_report(self) -> dict:
+        """What the agreement gate did over the tiles run so far: the tiles it weighed, those where the forest's
+        share rose above its weight (the two models disagreed), and the mean share over the points."""
+        if self.forest is None or not self.forest.gate:
+            return {"gate": False}
+        points = sum(n for n, _ in self.gate_weights)
+        raised = [(n, w) for n, w in self.gate_weights if w > self.forest.weight]
+        return {"gate": True, "tiles": len(self.gate_weights), "tiles_raised": len(raised),
+                "points_raised": sum(n for n, _ in raised),
+                "mean_weight": (sum(n * w for n, w in self.gate_weights) / points) if points else self.forest.weight}
+
     @property
     def forest_alone(self) -> bool:
         """The forest's weight is 1: the network's probabilities would count for nothing, so it is not run."""
@@ -114,8 +127,15 @@ class Predictor:
         fp = getattr(prepared, "forest_probs", None)
         if fp is None or self.forest is None:
             return probs
-        w = np.float32(self.forest.weight)
-        return (np.float32(1.0) - w) * probs + w * fp[: len(probs)]
+        fp = fp[: len(probs)]
+        w = self.forest.weight
+        if self.forest.gate and 0.0 < w < 1.0:
+            from fgcloud.models.forest import gated_weight
+
+            w = gated_weight(probs, fp, w)
+            self.gate_weights.append((len(probs), w))
+        w = np.float32(w)
+        return (np.float32(1.0) - w) * probs + w * fp
 
     def run(self, prepared: Prepared, n_core: int) -> np.ndarray:
         """Class probabilities of the first ``n_core`` points. (n_core, C) float32."""

@@ -318,6 +318,8 @@ class SegmentStage(Stage):
         self.timings["network"] = predictor.timings["network"]
         if predictor.forest is not None:
             self.timings["forest"] = predictor.timings.get("forest", 0.0)
+            if self.rep.forest is not None and not predictor.forest_alone:
+                self.rep.forest.update(predictor.gate_report())
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
         from fgcloud.inference.plausibility import Tally
 

@@ -10,6 +10,7 @@ pipeline carry none):
       {"software": "fgcloud", "version": "0.1.0", "command": "fgcloud segment a.laz -o b.laz",
        "model": "fgnet-v0-multi-rf", "weights_sha256": "…",  # only when segment ran
        "forest_weight": 0.5,  # when the checkpoint's forest ran (0: --forest-weight 0 dropped it)
+       "forest_gate": true,   # when its agreement gate weighed each tile (models.forest.gated_weight)
        "history": [ … the same keys for each earlier fgcloud step … ]}
 
   An input written by fgcloud has its fgcloud VLR replaced by the new one, the old steps kept in
@@ -104,6 +105,8 @@ def _models() -> dict:
         asked = getattr(stage.run_opts, "forest_weight", None)
         if forest is not None or asked == 0:
             out["forest_weight"] = float(forest.weight) if forest is not None else 0.0
+        if forest is not None and getattr(forest, "gate", False) and 0 < forest.weight < 1:
+            out["forest_gate"] = True  # the share rose on tiles where the two models disagreed (models.forest)
         return out
     return {}
 

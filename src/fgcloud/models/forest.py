@@ -52,6 +52,8 @@ class Forest:
     weight: float = 0.5
     #: what it was fitted on and with (plain data, for the card and the report)
     meta: dict | None = None
+    #: the agreement gate (``gated_weight``): on a tile where the two models disagree, the forest's share grows
+    gate: bool = False
 
     @property
     def n_trees(self) -> int:
@@ -78,7 +80,8 @@ class Forest:
         return {"format": FORMAT, "feature": torch.from_numpy(self.feature), "threshold": torch.from_numpy(self.threshold),
                 "right": torch.from_numpy(self.right), "leaf_value": torch.from_numpy(self.leaf_value),
                 "roots": torch.from_numpy(self.roots), "classes": list(self.classes), "feature_set": self.feature_set,
-                "n_features": int(self.n_features), "weight": float(self.weight), "meta": dict(self.meta or {})}
+                "n_features": int(self.n_features), "weight": float(self.weight), "gate": bool(self.gate),
+                "meta": dict(self.meta or {})}
 
     @classmethod
     def from_state(cls, table, source: str = "the weights file") -> Forest:
@@ -111,13 +114,16 @@ class Forest:
             feature_set = str(table["feature_set"])
         except (KeyError, TypeError, ValueError) as exc:
             raise bad(f"{type(exc).__name__}: {exc}") from None
+        gate = table.get("gate", False)  # absent: a forest saved before the gate (session 15) blends at its weight
+        if not isinstance(gate, bool):
+            raise bad(f"its gate is a {type(gate).__name__}, not true or false")
         if not 0.0 <= weight <= 1.0:
             raise bad(f"weight {weight} outside 0..1")
         meta = table.get("meta") or {}
         if not isinstance(meta, dict):
             raise bad(f"its meta is a {type(meta).__name__}, not a table")
         forest = cls(arrays["feature"], arrays["threshold"], arrays["right"], arrays["leaf_value"], arrays["roots"],
-                     classes, feature_set, n_features, weight, dict(meta))
+                     classes, feature_set, n_features, weight, dict(meta), gate)
         why = forest.problem()
         if why:
             raise bad(why)
@@ -235,7 +241,8 @@ def _predict(x, left, rgt, feat, thr, leaf_row, tree_depth, leaf_value, roots): 
     return out
 
 
-def from_sklearn(rf, classes: tuple[str, ...], feature_set: str, weight: float = 0.5, meta: dict | None = None) -> Forest:
+def from_sklearn(rf, classes: tuple[str, ...], feature_set: str, weight: float = 0.5, meta: dict | None = None,
+                 gate: bool = False) -> Forest:
     """The arrays of a fitted ``sklearn.ensemble.RandomForestClassifier`` (its classes are model class
     indices 0..C-1; a class no training point had gets probability 0)."""
     feats, thrs, rights, leaves, roots = [], [], [], [], []
@@ -263,11 +270,32 @@ def from_sklearn(rf, classes: tuple[str, ...], feature_set: str, weight: float =
         offset += t.node_count
         leaf_offset += int((~split).sum())
     forest = Forest(np.concatenate(feats), np.concatenate(thrs), np.concatenate(rights), np.concatenate(leaves),
-                    np.asarray(roots, np.int64), tuple(classes), feature_set, int(rf.n_features_in_), weight, meta)
+                    np.asarray(roots, np.int64), tuple(classes), feature_set, int(rf.n_features_in_), weight, meta, gate)
     why = forest.problem()
     if why:
         raise ValueError(f"internal error: the converted forest is not valid ({why})")
     return forest
+
+
+#: the agreement gate (docs/model-selection.md, "The agreement gate"): at or above GATE_HIGH agreement the forest
+#: keeps its weight, at or below GATE_LOW it labels the tile alone, linear between
+GATE_HIGH, GATE_LOW = 0.85, 0.65
+
+
+def gated_weight(network: np.ndarray, forest: np.ndarray, weight: float) -> float:
+    """The forest's share for one tile under the agreement gate: ``weight`` while the network's and the forest's
+    most probable classes agree on at least ``GATE_HIGH`` of the tile's points, 1 (the forest alone) at
+    ``GATE_LOW`` or less, linear between. ``network``, ``forest``: (n, classes) probabilities of the tile's points.
+    A network that is confidently wrong on a survey unlike its training data outvotes a mean; when the two models
+    disagree that much, the simpler one labels the tile."""
+    if len(network) == 0:
+        return weight
+    agree = float(np.mean(network.argmax(1) == forest.argmax(1)))
+    if agree >= GATE_HIGH:
+        return weight
+    if agree <= GATE_LOW:
+        return 1.0
+    return weight + (1.0 - weight) * (GATE_HIGH - agree) / (GATE_HIGH - GATE_LOW)
 
 
 def with_weight(forest: Forest | None, weight: float | None, source: str) -> Forest | None:

@@ -43,8 +43,9 @@ def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground
 
 def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str, ...], feature_set: str,
                points: int = POINTS, seed: int = 0, params: dict | None = None, weight: float = WEIGHT,
-               meta: dict | None = None):
-    """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair."""
+               meta: dict | None = None, gate: bool = True):
+    """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair, with the
+    agreement gate on (``gate``: the shipped recipe, docs/model-selection.md)."""
     try:
         from sklearn.ensemble import RandomForestClassifier
     except ImportError:
@@ -63,7 +64,7 @@ def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str,
         raise OptionError("no labelled point to fit the forest on")
     rf = RandomForestClassifier(**{**PARAMS, **(params or {})}, n_jobs=-1).fit(x, y)
     info = {"params": {**PARAMS, **(params or {})}, "points": int(len(y)), "seed": seed, **(meta or {})}
-    return from_sklearn(rf, classes, feature_set, weight, info)
+    return from_sklearn(rf, classes, feature_set, weight, info, gate)
 
 
 def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callable[[str], None] | None = None) -> dict:
