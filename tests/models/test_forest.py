@@ -325,12 +325,13 @@ def test_a_gated_forest_labels_a_tile_the_network_disagrees_on(tmp_path):
     assert "forest_gate" not in find(laspy.read(outs["plain"]).vlrs)
 
 
-def test_the_shipped_default_has_its_gate_and_an_old_forest_has_none(tmp_path, tiny_weights, sample_features):
+def test_a_forest_saved_without_a_gate_has_none(tiny_weights, sample_features):
+    """The shipped default's forest (session 15) has no gate: the gate passed the LOCO rule but lost up to 0.39
+    mIoU in the robustness matrix (docs/model-selection.md); a gate that is not true or false is refused."""
     from fgcloud.models.pretrained import resolve_weights
 
     shipped = resolve_weights(None)
-    assert forest_of(read_checkpoint(shipped), shipped).gate
-    model, cmap, _ = load_model(tiny_weights)
+    assert forest_of(read_checkpoint(shipped), shipped).gate is False
     table = small_forest(sample_features).to_state()
     del table["gate"]  # a forest saved before the gate (session 15)
     assert Forest.from_state(table).gate is False

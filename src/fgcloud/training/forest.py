@@ -43,9 +43,9 @@ def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground
 
 def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str, ...], feature_set: str,
                points: int = POINTS, seed: int = 0, params: dict | None = None, weight: float = WEIGHT,
-               meta: dict | None = None, gate: bool = True):
-    """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair, with the
-    agreement gate on (``gate``: the shipped recipe, docs/model-selection.md)."""
+               meta: dict | None = None, gate: bool = False):
+    """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair; ``gate``:
+    the agreement gate (``models.forest.gated_weight``; not the shipped recipe, docs/model-selection.md)."""
     try:
         from sklearn.ensemble import RandomForestClassifier
     except ImportError:
