@@ -103,6 +103,8 @@ def main() -> None:
     ap.add_argument("--folds", nargs="+", default=None, choices=FOLDS)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fgcloud-forest-features")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--channel-dropout", action="store_true",
+                    help="fit the forest with the recipe config's single_return / intensity_drop (F', E', G')")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     loco = json.loads(args.loco.read_text())
@@ -117,7 +119,9 @@ def main() -> None:
             ground = (state.get("inputs") or {}).get("ground") or recipe.ground
             samples = [cached_features(rows[rel], class_map, model.cfg, ground, recipe.ambiguous_ground_hag, args.cache)
                        for rel in loco[c]["train_files"]]
-            forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set)
+            dropout = {"single_return": recipe.single_return, "intensity_drop": recipe.intensity_drop} \
+                if args.channel_dropout else None
+            forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout)
             t_fit = time.perf_counter() - t0
             predictor = BothPredictor(model, class_map, "cpu", ground=dict(ground or {}), forest=forest)
             held = [rows[f["file"]] for f in loco[c]["network"]["files"]]

@@ -74,7 +74,8 @@ def write(args, cells: list[dict], started: float, table: list[str] | None = Non
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", nargs="+", default=list(PRETRAINED), choices=list(PRETRAINED))
+    ap.add_argument("--models", nargs="+", default=list(PRETRAINED),
+                    help="shipped models' names, or checkpoint files (a candidate before it ships)")
     ap.add_argument("--config", type=Path, default=REPO / "configs" / "multi-country-ft2.toml",
                     help="its validation files and their class sources")
     ap.add_argument("--perturbations", nargs="+", default=list(PERTURBATIONS), choices=list(PERTURBATIONS))

@@ -338,3 +338,49 @@ def test_a_forest_saved_without_a_gate_has_none(tiny_weights, sample_features):
     table["gate"] = "yes"
     with pytest.raises(InputError, match="gate is a str"):
         Forest.from_state(table)
+
+
+def test_channel_dropout_makes_single_return_and_intensity_free_points():
+    """Point by point, at the asked rates: return ratio 1 and number of returns 1/5 together, intensity 0; nothing
+    else changes."""
+    from fgcloud.training.forest import drop_feature_channels
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.3, 0.9, (20_000, 10)).astype(np.float32)
+    before = x.copy()
+    out = drop_feature_channels(x, {"single_return": 0.2, "intensity_drop": 0.1}, np.random.default_rng(1))
+    single = (out[:, 1] == 1.0) & (out[:, 2] == np.float32(0.2))
+    assert abs(single.mean() - 0.2) < 0.01 and ((out[:, 1] == 1.0) == single).all()
+    assert abs((out[:, 0] == 0).mean() - 0.1) < 0.01
+    assert np.array_equal(out[:, 3:], x[:, 3:]) and np.array_equal(out[~single, 1:3], x[~single, 1:3])
+    assert np.array_equal(x, before)  # a copy: the caller's features are left alone
+    with pytest.raises(Exception, match="only single_return and intensity_drop"):
+        drop_feature_channels(x, {"decimate": 0.5}, rng)
+
+
+def test_a_forest_fitted_with_channel_dropout_copes_with_a_sensor_without_returns_or_intensity():
+    """Fitted on one IGN tile, scored on another made single-return and without intensity (what the robustness
+    matrix does to a file): the forest fitted without dropout loses 0.03 of its accuracy, the one fitted with the
+    network's dropout (0.2 single return, 0.1 no intensity) under a third of that."""
+    from fgcloud.models.pretrained import resolve_weights
+    from tests.conftest import shared
+
+    folder = "als/ign/tiles_770500_6277500/"
+    train, test = shared(folder + "test_data_77050_627755_LA93_IGN69.laz"), shared(folder + "test_data_77060_627755_LA93_IGN69.laz")
+    model, cmap, state = load_model(resolve_weights("fgnet-v0-multi"))
+    ground = (state.get("inputs") or {}).get("ground") or {}
+    fit = [file_features(str(train), "ign", cmap, model.cfg, ground)]
+    x, y = file_features(str(test), "ign", cmap, model.cfg, ground)
+    plain = fit_forest(fit, tuple(cmap.names), "v3", points=30_000, params={"n_estimators": 8})
+    robust = fit_forest(fit, tuple(cmap.names), "v3", points=30_000, params={"n_estimators": 8},
+                        channel_dropout={"single_return": 0.2, "intensity_drop": 0.1})
+    assert robust.meta["channel_dropout"] == {"single_return": 0.2, "intensity_drop": 0.1}
+    bare = x.copy()
+    bare[:, 0], bare[:, 1], bare[:, 2] = 0.0, 1.0, 0.2  # what prepare gives such a sensor's points
+    ok = y >= 0
+
+    def right(forest, features):
+        return float((forest.predict_proba(features).argmax(1) == y)[ok].mean())
+
+    plain_loss, robust_loss = right(plain, x) - right(plain, bare), right(robust, x) - right(robust, bare)
+    assert plain_loss > 0.02 and robust_loss < plain_loss / 3, (plain_loss, robust_loss)

@@ -43,9 +43,14 @@ def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground
 
 def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str, ...], feature_set: str,
                points: int = POINTS, seed: int = 0, params: dict | None = None, weight: float = WEIGHT,
-               meta: dict | None = None, gate: bool = False):
+               meta: dict | None = None, gate: bool = False, channel_dropout: dict | None = None):
     """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair; ``gate``:
-    the agreement gate (``models.forest.gated_weight``; not the shipped recipe, docs/model-selection.md)."""
+    the agreement gate (``models.forest.gated_weight``; not the shipped recipe, docs/model-selection.md).
+
+    ``channel_dropout`` (``{"single_return": p, "intensity_drop": q}``, a training config's own values): each drawn
+    point is made single-return with probability p (return ratio 1, number of returns 1/5) and, independently,
+    loses its intensity with probability q, as the network's crops do (``training.data.drop_channels``), so that
+    the forest is not the one that breaks on a sensor without them."""
     try:
         from sklearn.ensemble import RandomForestClassifier
     except ImportError:
@@ -62,14 +67,43 @@ def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str,
     x, y = np.concatenate(xs), np.concatenate(ys)
     if len(y) == 0:
         raise OptionError("no labelled point to fit the forest on")
+    dropout = {k: float(v) for k, v in (channel_dropout or {}).items() if v}
+    if dropout:
+        x = drop_feature_channels(x, dropout, rng)
     rf = RandomForestClassifier(**{**PARAMS, **(params or {})}, n_jobs=-1).fit(x, y)
-    info = {"params": {**PARAMS, **(params or {})}, "points": int(len(y)), "seed": seed, **(meta or {})}
+    info = {"params": {**PARAMS, **(params or {})}, "points": int(len(y)), "seed": seed,
+            **({"channel_dropout": dropout} if dropout else {}), **(meta or {})}
     return from_sklearn(rf, classes, feature_set, weight, info, gate)
 
 
-def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callable[[str], None] | None = None) -> dict:
+#: where the feature sets (``models.inputs.FEATURE_SETS``) keep the channels a sensor may not give
+INTENSITY, RETURN_RATIO, NUM_RETURNS = 0, 1, 2
+
+
+def drop_feature_channels(x: np.ndarray, dropout: dict, rng: np.random.Generator) -> np.ndarray:
+    """A copy of the features ``x`` with ``training.data.drop_channels``'s dropout applied point by point: the
+    features ``prepare`` computes for a single-return point (return ratio 1, number of returns 1/5) and for a point
+    without intensity (0)."""
+    from fgcloud.models.inputs import FEATURE_SETS
+
+    assert all(FEATURE_SETS[s][:3] == ("intensity", "return_ratio", "num_returns") for s in FEATURE_SETS)
+    unknown = set(dropout) - {"single_return", "intensity_drop"}
+    if unknown:
+        raise OptionError(f"channel dropout of {', '.join(sorted(unknown))}: only single_return and intensity_drop")
+    x = x.copy()
+    single = rng.random(len(x)) < dropout.get("single_return", 0.0)
+    x[single, RETURN_RATIO] = 1.0
+    x[single, NUM_RETURNS] = 1.0 / 5.0
+    x[rng.random(len(x)) < dropout.get("intensity_drop", 0.0), INTENSITY] = 0.0
+    return x
+
+
+def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callable[[str], None] | None = None,
+                  channel_dropout: bool = False, gate: bool = False) -> dict:
     """Fit the forest on ``cfg``'s training files with the network of ``weights`` and write the checkpoint
-    (the same network, the forest in its ``"forest"`` table) to ``out``, atomically. Returns a summary."""
+    (the same network, the forest in its ``"forest"`` table) to ``out``, atomically. Returns a summary.
+    ``channel_dropout``: with ``cfg``'s own ``single_return`` / ``intensity_drop`` (``fit_forest``); ``gate``: the
+    agreement gate on."""
     import torch  # noqa: F401 - the checkpoint's tensors
 
     from fgcloud.io.writer import _umask, check_target
@@ -93,7 +127,8 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
         samples.append(file_features(path, cfg.source(path), class_map, model.cfg, ground, cfg.ambiguous_ground_hag))
         if log:
             log(f"forest features: {Path(path).name} ({len(samples[-1][1]):,} points)")
-    forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set,
+    dropout = {"single_return": cfg.single_return, "intensity_drop": cfg.intensity_drop} if channel_dropout else None
+    forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, gate=gate, channel_dropout=dropout,
                         meta={"trained_on": [str(Path(p).name) for p in cfg.train], "network": Path(weights).name})
     seconds = time.perf_counter() - t0
     meta = {k: v for k, v in state.items() if k not in ("format", "model", "config", "class_map", "optimizer", "forest")
