@@ -103,6 +103,7 @@ def main() -> None:
     ap.add_argument("--folds", nargs="+", default=None, choices=FOLDS)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fgcloud-forest-features")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--trees", type=int, default=None, help="keep the forest's first TREES trees (E32: 32)")
     ap.add_argument("--channel-dropout", action="store_true",
                     help="fit the forest with the recipe config's single_return / intensity_drop (F', E', G')")
     args = ap.parse_args()
@@ -122,6 +123,8 @@ def main() -> None:
             dropout = {"single_return": recipe.single_return, "intensity_drop": recipe.intensity_drop} \
                 if args.channel_dropout else None
             forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout)
+            if args.trees:
+                forest = forest.first_trees(args.trees)
             t_fit = time.perf_counter() - t0
             predictor = BothPredictor(model, class_map, "cpu", ground=dict(ground or {}), forest=forest)
             held = [rows[f["file"]] for f in loco[c]["network"]["files"]]

@@ -384,3 +384,23 @@ def test_a_forest_fitted_with_channel_dropout_copes_with_a_sensor_without_return
 
     plain_loss, robust_loss = right(plain, x) - right(plain, bare), right(robust, x) - right(robust, bare)
     assert plain_loss > 0.02 and robust_loss < plain_loss / 3, (plain_loss, robust_loss)
+
+
+def test_the_first_trees_are_the_forest_fitted_with_that_many(sample_features):
+    """scikit-learn grows tree i from the i-th draw of the forest's seed: the first 3 trees of a 6-tree forest give,
+    on real features, exactly the probabilities of the 3-tree forest (E32's premise)."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    x, y = sample_features
+    ok = y >= 0
+    names = tuple(DEFAULT_CLASS_MAP.names)
+    six = from_sklearn(RandomForestClassifier(n_estimators=6, max_depth=12, random_state=0).fit(x[ok][::4], y[ok][::4]),
+                       names, "v2")
+    three = from_sklearn(RandomForestClassifier(n_estimators=3, max_depth=12, random_state=0).fit(x[ok][::4], y[ok][::4]),
+                         names, "v2")
+    cut = six.first_trees(3)
+    assert cut.problem() is None and cut.n_trees == 3 and cut.meta["trees_kept"] == 3
+    assert np.array_equal(cut.predict_proba(x), three.predict_proba(x))
+    assert not np.array_equal(six.predict_proba(x), three.predict_proba(x))
+    with pytest.raises(ValueError):
+        six.first_trees(7)
