@@ -18,8 +18,8 @@ import numpy as np
 from fgcloud.classes import ClassMap
 from fgcloud.errors import OptionError
 
-#: the forest of docs/model-selection.md (session 15's rule, written before its runs)
-PARAMS = {"n_estimators": 64, "max_depth": 18, "min_samples_leaf": 10, "max_features": "sqrt", "random_state": 0}
+#: the forest of docs/model-selection.md (session 15's rule, written before its runs; 32 trees since session 16's E32)
+PARAMS = {"n_estimators": 32, "max_depth": 18, "min_samples_leaf": 10, "max_features": "sqrt", "random_state": 0}
 POINTS = 300_000
 WEIGHT = 0.5
 
