@@ -286,3 +286,25 @@ def test_with_the_dtm_an_isolated_points_side_is_the_grounds(tile):
         assert np.array_equal(codes[plain], np.where(under[plain], 7, 18))
     # without the DTM the paper's own side stands
     assert (det.noise_classes(np.full(3, det.PAPER, np.uint8), np.array([True, False, True])) == [7, 18, 7]).all()
+
+
+def test_remove_says_how_many_kept_points_the_input_called_noise(tmp_path):
+    """St_Barth's producer classes 38 points 7; --action remove drops what the detectors flag and never a point for
+    its input class alone, so the ones they miss stay: the summary line and the report count them (they were kept
+    without a word), and name the command that drops them."""
+    import json
+
+    from fgcloud.cli.main import app
+    from tests.conftest import shared
+
+    src = shared("als/ign/St_Barth_RGAF09_UTM20N_IGN_1988_SB_subset_100m.laz")
+    out, rep = tmp_path / "clean.laz", tmp_path / "r.json"
+    res = CliRunner().invoke(app, ["filter", str(src), "-o", str(out), "--action", "remove", "--report", str(rep)])
+    assert res.exit_code == 0, res.output
+    left = int(np.isin(np.asarray(laspy.read(out).classification), [7, 18]).sum())
+    report = json.loads(rep.read_text())
+    assert 0 < left < 38 and report["input_noise_kept"] == left
+    assert f"{left} kept points were noise (class 7/18) in the input" in res.stderr
+    assert "translate --drop-classes 7,18" in res.stderr
+    res = CliRunner().invoke(app, ["filter", str(src), "-o", str(tmp_path / "c.laz"), "--report", str(tmp_path / "c.json")])
+    assert res.exit_code == 0 and json.loads((tmp_path / "c.json").read_text())["input_noise_kept"] == 0  # classify

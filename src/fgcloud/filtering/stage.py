@@ -95,6 +95,8 @@ class FilterReport(StageReport):
     rejected_gaussian: int = 0
     rejected_points: int = 0  # flagged by any method (a point flagged by two counts once)
     rejected_by: dict = field(default_factory=dict)  # per method (a point may count under several)
+    #: with --action remove: points kept that the input already classes noise (7 or 18), which no detector flagged
+    input_noise_kept: int = 0
     methods: list = field(default_factory=list)
     noise: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
@@ -121,7 +123,11 @@ class FilterReport(StageReport):
         if "paper" in self.methods and self.config:
             line += (f"; r = {self.config['radius']:.3f} m, mu = {self.model.get('mu', float('nan')):.4f}, "
                      f"sigma = {self.model.get('sigma', float('nan')):.4f}")
-        return line + f"; methods {','.join(self.methods)}"
+        line += f"; methods {','.join(self.methods)}"
+        if self.input_noise_kept:  # remove drops what the detectors flag, never a point for its input class alone
+            line += (f"; {self.input_noise_kept} kept points were noise (class 7/18) in the input: "
+                     "fgcloud translate --drop-classes 7,18 drops them")
+        return line
 
     def stage_dict(self) -> dict:
         """The filter's own figures (a stage of ``fgcloud run``)."""
@@ -134,7 +140,8 @@ class FilterReport(StageReport):
     def _figures(self, **options) -> dict:
         return {"points_in": self.points_in, "kept": self.kept, "rejected": self.rejected,
                 "rejected_isolated": self.rejected_isolated, "rejected_gaussian": self.rejected_gaussian,
-                "rejected_by": self.rejected_by, "methods": self.methods, "noise": self.noise,
+                "rejected_by": self.rejected_by, "input_noise_kept": self.input_noise_kept, "methods": self.methods,
+                "noise": self.noise,
                 "action": self.run.get("action"), "config": self.config, "radius_auto": self.radius_auto,
                 "density_per_m2": self.density_per_m2, "model": self.model, "tiles": self.tiles, **options,
                 "run": self.run, "added_dims": self.added_dims}
@@ -314,7 +321,10 @@ class FilterStage(Stage):
         out = self._annotate(start, records, header)
         action = self.run_opts.action
         if action is Action.remove:
-            return out[np.flatnonzero(~noise)]
+            keep = np.flatnonzero(~noise)
+            cls = np.asarray(out.classification)[keep]
+            self.rep.input_noise_kept += int(np.count_nonzero((cls == LOW_NOISE) | (cls == HIGH_NOISE)))
+            return out[keep]
         if action is Action.classify:
             cls = np.asarray(out.classification).copy()
             if self.noise_code is None:
