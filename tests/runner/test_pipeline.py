@@ -88,8 +88,8 @@ def test_run_option_errors_are_one_line(tmp_path):
 RUN_KEYS = {"warnings", "timings_s", "inputs", "outputs"}
 #: each command's ``--report`` keys, in their order, as before the one stage contract (``run_stage``, issue 30)
 REPORT_KEYS = {
-    "filter": ["points_in", "kept", "rejected", "rejected_isolated", "rejected_gaussian", "rejected_by", "methods",
-               "noise", "action", "config", "radius_auto", "density_per_m2", "model", "tiles", "jobs", "tile_points",
+    "filter": ["points_in", "kept", "rejected", "rejected_isolated", "rejected_gaussian", "rejected_by",
+               "input_noise_kept", "methods", "noise", "action", "config", "radius_auto", "density_per_m2", "model", "tiles", "jobs", "tile_points",
                "run", "added_dims", "warnings", "timings_s", "inputs", "outputs"],
     "sample": ["points_in", "kept", "config", "radius", "density_source", "tiles", "tile_independent", "jobs",
                "tile_points", "warnings", "timings_s", "inputs", "outputs"],
