@@ -149,7 +149,7 @@ def test_train_fits_a_forest_beside_a_network(tmp_path, tiny_weights):
     assert res.exit_code == 0, (res.output, res.exception)
     state = read_checkpoint(out)
     forest = forest_of(state, str(out), tuple(DEFAULT_CLASS_MAP.names), "v2")
-    assert forest.n_trees == 64 and forest.meta["points"] > 50_000
+    assert forest.n_trees == 32 and forest.meta["points"] > 50_000
     assert all(torch.equal(a, b) for a, b in zip(state["model"].values(), read_checkpoint(tiny_weights)["model"].values(),
                                                   strict=True))
     again = runner.invoke(app, ["train", "--config", str(config), "--forest", str(tiny_weights), "-o", str(out)])
@@ -335,8 +335,10 @@ def test_a_forest_saved_without_a_gate_has_none(tiny_weights, sample_features):
     table = small_forest(sample_features).to_state()
     del table["gate"]  # a forest saved before the gate (session 15)
     assert Forest.from_state(table).gate is False
+    table["gate"] = np.bool_(True)  # numpy's bool is a yes or no too
+    assert Forest.from_state(table).gate is True
     table["gate"] = "yes"
-    with pytest.raises(InputError, match="gate is a str"):
+    with pytest.raises(InputError, match="gate is of type str"):
         Forest.from_state(table)
 
 
@@ -404,3 +406,29 @@ def test_the_first_trees_are_the_forest_fitted_with_that_many(sample_features):
     assert not np.array_equal(six.predict_proba(x), three.predict_proba(x))
     with pytest.raises(ValueError):
         six.first_trees(7)
+    # a checked forest may number its leaf rows in any order (a file's, not scikit-learn's): the kept ones are
+    # renumbered, not cut at a count (which read past the leaf table: a reviewer finding)
+    from dataclasses import replace
+
+    order = np.arange(len(six.leaf_value))[::-1]
+    leaf = six.feature < 0
+    right = six.right.copy()
+    right[leaf] = len(order) - 1 - right[leaf]
+    shuffled = replace(six, right=right, leaf_value=six.leaf_value[order])
+    assert shuffled.problem() is None and np.array_equal(shuffled.predict_proba(x), six.predict_proba(x))
+    assert np.array_equal(shuffled.first_trees(3).predict_proba(x), three.predict_proba(x))
+    cut = replace(six, meta={"params": {"n_estimators": 6, "max_depth": 12}}).first_trees(2)
+    assert cut.meta == {"params": {"n_estimators": 2, "max_depth": 12}, "trees_kept": 2}  # what it now equals
+
+
+def test_the_gate_report_is_off_where_the_gate_cannot_weigh(sample_features):
+    """A gate at a share of 0 or 1 weighs nothing (as _blend): the report says off, not on with no tiles (reviewer)."""
+    from dataclasses import replace
+
+    from fgcloud.inference.predict import Predictor
+
+    forest = small_forest(sample_features, gate=True)
+    for weight, on in ((0.0, False), (1.0, False), (0.5, True)):
+        pred = Predictor(None, DEFAULT_CLASS_MAP, forest=replace(forest, weight=weight))
+        pred.gate_weights.append((10, max(weight, 0.5)))
+        assert pred.gate_report()["gate"] is on, weight

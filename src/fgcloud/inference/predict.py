@@ -109,8 +109,8 @@ class Predictor:
     def gate_report(self) -> dict:
         """What the agreement gate did over the tiles run so far: the tiles it weighed, those where the forest's
         share rose above its weight (the two models disagreed), and the mean share over the points."""
-        if self.forest is None or not self.forest.gate:
-            return {"gate": False}
+        if self.forest is None or not (self.forest.gate and 0.0 < self.forest.weight < 1.0):
+            return {"gate": False}  # as _blend: at a share of 0 or 1 the gate has nothing to weigh
         points = sum(n for n, _ in self.gate_weights)
         raised = [(n, w) for n, w in self.gate_weights if w > self.forest.weight]
         return {"gate": True, "tiles": len(self.gate_weights), "tiles_raised": len(raised),

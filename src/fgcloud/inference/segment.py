@@ -306,6 +306,7 @@ class SegmentStage(Stage):
         self.code = cols.add("segment_code", np.uint8)
         t = time.perf_counter()
         predictor.timings.update(prepare=0.0, network=0.0, forest=0.0, autocast_fallbacks=0)
+        predictor.gate_weights.clear()  # a predictor run again (benchmarks) reports this run's tiles only
         progress = ctx.progress
         for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
                                           on_tile=(lambda tile: progress("network", tile.n_core)) if progress else None):

@@ -85,14 +85,21 @@ class Forest:
 
         if not 1 <= k <= self.n_trees:
             raise ValueError(f"{k} trees of a forest of {self.n_trees}")
-        if k == self.n_trees:
-            return self
-        end = int(self.roots[k])
-        leaves = int((self.feature[:end] < 0).sum())  # leaf rows are numbered tree after tree
-        meta = {**(self.meta or {}), "trees_kept": k}
-        return replace(self, feature=self.feature[:end].copy(), threshold=self.threshold[:end].copy(),
-                       right=self.right[:end].copy(), leaf_value=self.leaf_value[:leaves].copy(),
-                       roots=self.roots[:k].copy(), meta=meta)
+        meta = dict(self.meta or {})
+        if isinstance(meta.get("params"), dict):
+            meta["params"] = {**meta["params"], "n_estimators": k}  # what it equals
+        meta["trees_kept"] = k
+        end = int(self.roots[k]) if k < self.n_trees else len(self.feature)
+        feature, right = self.feature[:end].copy(), self.right[:end].copy()
+        leaf = feature < 0
+        # the kept leaves' rows, numbered anew (a checked forest may order its leaf rows any way)
+        rows, right[leaf] = np.unique(right[leaf], return_inverse=True)
+        out = replace(self, feature=feature, threshold=self.threshold[:end].copy(), right=right,
+                      leaf_value=self.leaf_value[rows].copy(), roots=self.roots[:k].copy(), meta=meta)
+        why = out.problem()
+        if why:
+            raise ValueError(f"internal error: the first {k} trees are not a valid forest ({why})")
+        return out
 
     def to_state(self) -> dict:
         """The checkpoint's ``"forest"`` table: tensors and plain data only."""
@@ -121,7 +128,7 @@ class Forest:
                 arrays[key] = np.ascontiguousarray(value)
             elif hasattr(value, "numpy") and hasattr(value, "dtype"):
                 try:
-                    arrays[key] = np.ascontiguousarray(value.numpy())
+                    arrays[key] = np.ascontiguousarray((value.detach() if hasattr(value, "detach") else value).numpy())
                 except (TypeError, RuntimeError):  # a tensor type numpy has not (bfloat16, ...)
                     raise bad(f"{key!r} is {value.dtype}, expected {np.dtype(dtype)}") from None
             else:
@@ -136,8 +143,9 @@ class Forest:
         except (KeyError, TypeError, ValueError) as exc:
             raise bad(f"{type(exc).__name__}: {exc}") from None
         gate = table.get("gate", False)  # absent: a forest saved before the gate (session 15) blends at its weight
-        if not isinstance(gate, bool):
-            raise bad(f"its gate is a {type(gate).__name__}, not true or false")
+        if not isinstance(gate, (bool, np.bool_)):
+            raise bad(f"its gate is of type {type(gate).__name__}, not true or false")
+        gate = bool(gate)
         if not 0.0 <= weight <= 1.0:
             raise bad(f"weight {weight} outside 0..1")
         meta = table.get("meta") or {}
