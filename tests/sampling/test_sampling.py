@@ -12,7 +12,7 @@ from fgcloud.models.chain import build_chain
 from fgcloud.sampling import SampleConfig, run_sample, top_m_threshold
 from fgcloud.sampling.stage import share_out
 from fgcloud.spatial.sampling import fps_indices, hash_uniform, local_density, voxel_winners
-from tests.conftest import FIXTURES, shared
+from tests.conftest import FIXTURES, SAMPLE, shared
 
 FIXTURE = FIXTURES / "test_noepsg_043500_629205_IGN69.laz"
 N = 17_845
@@ -171,3 +171,39 @@ def test_select_top_matches_streaming_threshold():
         t = top_m_threshold(keys, m, chunk=999)
         mask, _ = t.select(keys, t.ties)
         assert np.array_equal(select_top(keys, m), np.flatnonzero(mask))
+
+
+def test_voxels_are_on_the_crs_grid_so_a_catalog_matches_its_merge(tmp_path):
+    """A real tile cut in two files at a non-integer x: the two files sampled as a catalog (each with its neighbour's
+    points as context) keep exactly the points the whole tile keeps. The grid used to start at each cloud's own
+    floored minimum, so with a 0.7 m voxel the two files' grids were shifted against the whole tile's."""
+    from typer.testing import CliRunner
+
+    from fgcloud.cli.main import app
+
+    las = laspy.read(SAMPLE)  # the shipped IGN tile
+    x = np.asarray(las.x)
+    cut = float(np.floor(np.median(x))) + 0.35
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    for name, mask in (("a", x < cut), ("b", x >= cut)):
+        part = laspy.LasData(las.header)
+        part.points = las.points[mask]
+        part.write(parts / f"{name}.las")
+    whole = tmp_path / "whole.las"
+    las.write(whole)
+    runner = CliRunner()
+    res = runner.invoke(app, ["sample", str(whole), "-o", str(tmp_path / "whole_v.las"), "--method", "voxel",
+                              "--voxel-size", "0.7", "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["sample", str(parts / "a.las"), str(parts / "b.las"), "-o", str(tmp_path / "out"),
+                              "--method", "voxel", "--voxel-size", "0.7", "-q"])
+    assert res.exit_code == 0, res.output
+
+    def keys(path):
+        p = laspy.read(path)
+        return set(zip(np.asarray(p.X).tolist(), np.asarray(p.Y).tolist(), np.asarray(p.Z).tolist(),
+                       np.asarray(p.gps_time).tolist()))
+
+    merged = keys(tmp_path / "out" / "a.las") | keys(tmp_path / "out" / "b.las")
+    assert len(merged) > 1000 and merged == keys(tmp_path / "whole_v.las")

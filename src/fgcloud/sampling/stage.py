@@ -7,7 +7,7 @@ How each method meets its target across tiles (docs/sampling.md):
   streaming passes; the result is exactly m points and does not depend on the tiling at all.
   IDS density is the neighbour count within r (tiles carry a halo of r), or an extra dimension
   written earlier by ``fgcloud filter --density-dim`` (then no neighbour search runs).
-* ``voxel`` keeps one point per voxel of ``--voxel-size`` on a grid fixed to the cloud origin;
+* ``voxel`` keeps one point per voxel of ``--voxel-size`` on a grid of the CRS's coordinates (multiples of the size);
   tiles carry a halo of one voxel diagonal, so the winner of a voxel straddling a tile border
   is the same as in the whole cloud: tile-independent.
 * ``fps`` is inherently global; it runs per tile with the count shared out in proportion to each
@@ -107,11 +107,11 @@ def _density_tile(tile: Tile, radius: float, k: int) -> tuple[np.ndarray, np.nda
     return core["index"], local_density(xyz, hxyz, radius, k)
 
 
-def _voxel_tile(tile: Tile, size: float, mode: str) -> np.ndarray:
+def _voxel_tile(tile: Tile, size: float, mode: str, origin: tuple[float, float, float]) -> np.ndarray:
     core, halo = tile.load()
     pts = np.concatenate([core, halo])
     xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)
-    win = voxel_winners(xyz, pts["index"], size, mode)
+    win = voxel_winners(xyz, pts["index"], size, mode, origin)
     return pts["index"][win[win < len(core)]]
 
 
@@ -192,7 +192,8 @@ class SampleStage(Stage):
         else:
             self.keep = cols.add("sample_keep", np.bool_, False)
             if cfg.method == "voxel":
-                job = functools.partial(_voxel_tile, size=float(cfg.voxel_size), mode=cfg.voxel_mode)
+                job = functools.partial(_voxel_tile, size=float(cfg.voxel_size), mode=cfg.voxel_mode,
+                                        origin=tuple(float(v) for v in tiled.origin))  # the CRS's grid
             else:
                 counts = share_out(cfg.target(n), [t.n_core for t in tiled.tiles])
                 job = functools.partial(_fps_tile, counts={t.id: c for t, c in zip(tiled.tiles, counts, strict=True)},

@@ -134,17 +134,22 @@ def select_top(keys: np.ndarray, m: int) -> np.ndarray:
 VOXEL_MODES = ("nearest", "first")
 
 
-def voxel_winners(xyz: np.ndarray, index: np.ndarray, size: float, mode: str = "nearest") -> np.ndarray:
+def voxel_winners(xyz: np.ndarray, index: np.ndarray, size: float, mode: str = "nearest",
+                  origin: np.ndarray | None = None) -> np.ndarray:
     """Positions (into ``xyz``) of one point per occupied voxel of side ``size``.
 
     ``nearest``: the point nearest the voxel centre; ``first``: the lowest global index. Ties go
     to the lowest global index, so the winner of a voxel does not depend on which points of
-    other voxels are present. Voxels are aligned on the origin of ``xyz``'s coordinates.
+    other voxels are present. Voxels are aligned on multiples of ``size`` of ``xyz + origin`` (the
+    coordinates' own origin when None): with the cloud's origin, on the CRS's own coordinates, so that
+    two files of a catalog, or a file and its merge with others, share one grid.
     """
     if mode not in VOXEL_MODES:
         raise OptionError(f"--voxel-mode must be one of {', '.join(VOXEL_MODES)} (got {mode!r})")
     if len(xyz) == 0:
         return np.empty(0, dtype=np.int64)
+    if origin is not None:
+        xyz = xyz + np.asarray(origin, np.float64)
     cell = np.floor(xyz / size).astype(np.int64)
     if mode == "nearest":
         score = ((xyz - (cell + 0.5) * size) ** 2).sum(axis=1)
