@@ -203,7 +203,7 @@ def test_voxels_are_on_the_crs_grid_so_a_catalog_matches_its_merge(tmp_path):
     def keys(path):
         p = laspy.read(path)
         return set(zip(np.asarray(p.X).tolist(), np.asarray(p.Y).tolist(), np.asarray(p.Z).tolist(),
-                       np.asarray(p.gps_time).tolist()))
+                       np.asarray(p.gps_time).tolist(), strict=True))
 
     merged = keys(tmp_path / "out" / "a.las") | keys(tmp_path / "out" / "b.las")
     assert len(merged) > 1000 and merged == keys(tmp_path / "whole_v.las")
