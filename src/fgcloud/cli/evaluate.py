@@ -39,6 +39,7 @@ def evaluate_cmd(
     protocol: Annotated[Optional[ProtocolName], typer.Option(
         "--protocol", help="Score as a benchmark does (files from fgcloud convert; docs/datasets.md): its classes "
         "and metrics, e.g. semantickitti: mIoU over the 19 classes, 0 ignored.")] = None,
+    bridges: Annotated[bool, typer.Option("--bridges", help="Score with segment --bridges' deck rule applied.")] = False,
     tile_points: TilePoints = 500_000,
     bounds: BoundsOpt = None,
     polygon: PolygonOpt = None,
@@ -82,7 +83,7 @@ def evaluate_cmd(
         if crop is not None:
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
-                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest)
+                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest, bridges=bridges)
         if res["points"]:
             warn(clouds, "evaluate")
     res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,

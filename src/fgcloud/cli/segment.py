@@ -38,6 +38,9 @@ def segment_cmd(
     keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched (the "
                                               "network has no noise class); 'none' relabels every point.")] = "7,18",
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
+    bridges: Annotated[bool, typer.Option("--bridges", help="Bridge decks (17) among the points the model calls "
+                                          "building: level with the ground at both ends, 2 m above the terrain "
+                                          "between; 1+ pt/m2 (docs/model.md, 'Bridges').")] = False,
     halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
     workers: Annotated[Optional[int], typer.Option("--workers", hidden=True, help="Deprecated: CPU threads "
                                                    "preparing upcoming tiles (0: none; default 1).")] = None,

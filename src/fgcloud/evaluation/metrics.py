@@ -54,9 +54,13 @@ class ScoreReport(StageReport):
     density: float = 0.0
     cm: np.ndarray | None = None  # (n, n) int64, the file's confusion matrix
     names: tuple[str, ...] = field(default_factory=tuple)
+    bridges: dict | None = None  # the deck rule's figures (None: not asked for)
 
     def stage_dict(self) -> dict:
-        return {"file": self.file, "source": self.source, "density": self.density, **scores(self.cm, self.names)}
+        out = {"file": self.file, "source": self.source, "density": self.density, **scores(self.cm, self.names)}
+        if self.bridges is not None:
+            out["bridges"] = self.bridges
+        return out
 
 
 class ScoreStage(Stage):
@@ -69,8 +73,10 @@ class ScoreStage(Stage):
 
     name = "evaluate"
 
-    def __init__(self, predictor: Predictor, source: str = "asprs", *, halo: float = 10.0, workers: int = 1) -> None:
+    def __init__(self, predictor: Predictor, source: str = "asprs", *, halo: float = 10.0, workers: int = 1,
+                 bridges: bool = False) -> None:
         self.predictor = predictor
+        self.bridges = bridges
         self.halo_m = halo
         self.workers = workers
         names = tuple(predictor.class_map.names)
@@ -97,6 +103,10 @@ class ScoreStage(Stage):
         for index, probs in predict_tiles(self.predictor, ctx.tiled.tiles, workers=self.workers):
             scatter(index, (self.pred, probs.argmax(axis=1)))
             ctx.columns.release()
+        if self.bridges:  # as segment --bridges writes them
+            from fgcloud.inference.bridges import mark_bridges
+
+            self.rep.bridges = mark_bridges(ctx.tiled, self.pred, self.rep.names, self.predictor.cloud_dtm(ctx.tiled))
 
     def apply(self, start: int, records, header):
         part = np.asarray(self.pred[start : start + len(records)], dtype=np.int64)
@@ -112,7 +122,7 @@ class ScoreStage(Stage):
 
 def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground: dict | None = None,
                     tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1,
-                    forest=None) -> dict:
+                    forest=None, bridges: bool = False) -> dict:
     """Scores of ``model`` on labelled ``clouds`` (each file on its own): pooled over all files, and
     per file (``files``: each file's scores over the classes it has).
 
@@ -126,7 +136,7 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
     predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest)
     files = []
     for i, cloud in enumerate(clouds):
-        stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers)
+        stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers, bridges=bridges)
         run_stage(stage, [cloud], None, PipelineOptions(tile_points=tile_points))
         cm += stage.rep.cm
         files.append(stage.rep.stage_dict())

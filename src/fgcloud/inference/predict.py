@@ -77,6 +77,16 @@ class Predictor:
         self.dtm = cloud_dtm(tiled, GroundConfig(**self.ground), progress)
         return time.perf_counter() - t
 
+    def cloud_dtm(self, tiled):
+        """The attached cloud's DTM: the model's own, or (a model without a DTM input) one made with the model's
+        ground parameters, for what reads heights after the network (the collapse guard, the deck rule)."""
+        if self.dtm is not None:
+            return self.dtm
+        from fgcloud.ground.dtm import GroundConfig
+        from fgcloud.ground.stage import cloud_dtm
+
+        return cloud_dtm(tiled, GroundConfig(**self.ground))
+
     @property
     def backend(self) -> str:
         """``torch`` (an FGNet) or ``onnx`` (an ``inference.backends.OnnxNetwork``)."""

@@ -88,6 +88,8 @@ class SegmentRun:
     dim_prefix: str = ""
     #: implausible labels (``inference.plausibility``) are an error (exit 3, nothing written), not a warning
     strict: bool = False
+    #: bridge decks among the points called building (``inference.bridges``)
+    bridges: bool = False
 
     def __post_init__(self) -> None:
         if self.write not in values(WriteMode):
@@ -120,6 +122,7 @@ class SegmentReport(StageReport):
     domain: dict = field(default_factory=dict)  # what the input looks like to the model (domain_check)
     plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
     forest: dict | None = None  # the checkpoint's forest as run: trees and its share (None: the network alone)
+    bridges: dict | None = None  # the deck rule's figures (None: not asked for)
 
     def stage_dict(self) -> dict:
         return {"points": self.points, "tiles": self.tiles, "device": self.device, "backend": self.backend,
@@ -127,7 +130,7 @@ class SegmentReport(StageReport):
                 "weights": weights_record(self.weights), "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
-                "forest": self.forest,
+                "forest": self.forest, "bridges": self.bridges,
                 "timings_s": self.timings, "seconds_per_1e5": per_1e5(self.timings, self.points)}
 
 
@@ -256,6 +259,7 @@ class SegmentStage(Stage):
         import torch
 
         predictor, tiled = self.predictor, ctx.tiled
+        self._own_dtm = None  # a stage runs once per file of a catalog: never another file's DTM
         self._check_codes(tiled.clouds, predictor.class_map)
         self.rep.device, self.rep.threads, self.rep.weights = predictor.device, torch.get_num_threads(), self.weights
         forest = predictor.forest
@@ -322,6 +326,14 @@ class SegmentStage(Stage):
             if self.rep.forest is not None and not predictor.forest_alone:
                 self.rep.forest.update(predictor.gate_report())
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
+        if run.bridges:
+            from fgcloud.inference.bridges import mark_bridges
+
+            t = time.perf_counter()
+            code = [(self.code, int(cmap.to_asprs(np.array([cmap.names.index("bridge")]))[0]))] \
+                if "bridge" in cmap.names else []
+            self.rep.bridges = mark_bridges(tiled, self.pred, tuple(cmap.names), self._dtm(tiled), also=tuple(code))
+            self.timings["bridges"] = time.perf_counter() - t
         from fgcloud.inference.plausibility import Tally
 
         tally = Tally(cmap.names)
@@ -340,18 +352,19 @@ class SegmentStage(Stage):
         self.keep[list(run.keep_classes)] = True
         ctx.timings.update({f"segment_{k}" if k in ("ground", "compile") else k: v for k, v in self.timings.items()})
 
+    def _dtm(self, tiled: TiledCloud):
+        """The cloud's DTM for the guard and the deck rule (made once a file when the model has none)."""
+        if self._own_dtm is None:
+            self._own_dtm = self.predictor.cloud_dtm(tiled)
+        return self._own_dtm
+
     def _guard(self, tiled: TiledCloud, tally=None) -> None:
         """The collapse guard (``inference.plausibility``): the labels against the cloud's DTM and returns.
         ``tally``: the evidence already counted (by ``_split_vegetation``), else counted here."""
         from fgcloud.inference.plausibility import Tally, judge
 
         if tally is None:
-            dtm = self.predictor.dtm
-            if dtm is None:  # a model without a DTM input: the guard computes one
-                from fgcloud.ground.dtm import GroundConfig
-                from fgcloud.ground.stage import cloud_dtm
-
-                dtm = cloud_dtm(tiled, GroundConfig(**self.predictor.ground))
+            dtm = self._dtm(tiled)
             tally = Tally(self.predictor.class_map.names)
             for tile in tiled.tiles:
                 release_pages(self.pred)

@@ -81,7 +81,8 @@ def segment_config(p: dict):
                       keep_classes=codes(p["keep_classes"]), split_vegetation=p["split_vegetation"],
                       workers=p["workers"], prefetch=p["prefetch"], batch_points=p["batch_points"],
                       compile=p["compile_"], force=p.get("force", False), tmp_dir=p.get("tmp_dir"),
-                      dim_prefix=p["dim_prefix"], backend=_v(p.get("backend", "auto")), strict=p.get("strict", False))
+                      dim_prefix=p["dim_prefix"], backend=_v(p.get("backend", "auto")), strict=p.get("strict", False),
+                      bridges=p.get("bridges", False))
 
 
 def make_stage(name: str, p: dict):

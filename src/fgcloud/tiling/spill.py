@@ -91,6 +91,12 @@ class Tile:
     context_path: str = ""
     n_context: int = 0
 
+    def load_core(self) -> np.ndarray:
+        """The tile's core points alone (BLOCK_DTYPE, global input order)."""
+        core = np.empty(self.n_core, dtype=BLOCK_DTYPE)
+        self._read_spill(self.core_path, core)
+        return core
+
     def load(self) -> tuple[np.ndarray, np.ndarray]:
         """The tile's core and halo points, each a BLOCK_DTYPE array in global input order.
 
