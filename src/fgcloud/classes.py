@@ -141,16 +141,26 @@ def class_sources() -> dict[str, dict[int, str]]:
 
 
 def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
-    """Class codes from an option's comma-separated text (``"2,6"``); () for None (not given) or ``"none"``. An
-    empty text is refused: ``--keep-classes "$CODES"`` with CODES unset would drop a safeguard unseen."""
+    """Class codes from an option's comma-separated text (``"2,6"``, with ranges: ``"7,18,64-255"``); () for None
+    (not given) or ``"none"``. An empty text is refused: ``--keep-classes "$CODES"`` with CODES unset would drop a
+    safeguard unseen."""
     if text is None or text.strip().lower() == "none":
         return ()
     if not text.strip():
-        raise OptionError(f"{option} '': empty; give class codes (e.g. 7,18) or 'none'")
+        raise OptionError(f"{option} '': empty; give class codes (e.g. 7,18 or 64-255) or 'none'")
+    out: list[int] = []
     try:
-        out = tuple(int(c) for c in text.split(",") if c.strip())
+        for part in (c.strip() for c in text.split(",")):
+            if not part:
+                continue
+            low, dash, high = part.partition("-")
+            first, last = (int(low), int(high)) if dash else (int(part), int(part))
+            if first > last:
+                raise OptionError(f"{option} {text!r}: range {part} runs backwards (write {last}-{first})")
+            out += range(first, last + 1)
     except ValueError:
-        raise OptionError(f"{option} must be comma-separated class codes (got {text!r})") from None
+        raise OptionError(f"{option} must be comma-separated class codes or ranges such as 64-255 (got {text!r})") \
+            from None
     if any(not 0 <= c <= 255 for c in out):
         raise OptionError(f"{option} codes must be 0-255 (got {text!r})")
-    return out
+    return tuple(out)

@@ -146,3 +146,38 @@ def test_water_and_bridge_labels_are_never_made_ground_by_default(tmp_path):
     res = invoke("ground", "-q", src, "-o", tmp_path / "n.laz", "--keep-classes", "none")
     assert res.exit_code == 0, res.output
     assert (np.asarray(laspy.read(tmp_path / "n.laz").classification)[marked] == 2).mean() > 0.9
+
+
+def test_a_producers_own_codes_are_never_made_ground_by_default(tmp_path):
+    """ASPRS LAS 1.4 leaves codes 64-255 to the producer (IGN LiDAR HD: 64 and 65 artefacts, 66 virtual points,
+    67 buildings of other kinds): a ground filter cannot know what they mean, so by default it never overwrites
+    them. SMRF made 79 of this real tile's 96 such points ground before. An explicit list means exactly its codes,
+    and ``--keep-classes none`` lets SMRF make any of them ground."""
+    src = shared("als/ign/test_semis_2021_0382_6565_LA93_IGN69_cropped.laz")
+    before = np.asarray(laspy.read(src).classification)
+    own = before >= 64
+    assert own.sum() == 96  # 65: 89, 67: 7
+    res = invoke("ground", "-q", src, "-o", tmp_path / "d.laz")
+    assert res.exit_code == 0, res.output
+    assert np.array_equal(np.asarray(laspy.read(tmp_path / "d.laz").classification)[own], before[own])
+    for keep in ("none", "7,18"):
+        res = invoke("ground", "-q", src, "-o", tmp_path / f"{keep}.laz", "--keep-classes", keep)
+        assert res.exit_code == 0, res.output
+        after = np.asarray(laspy.read(tmp_path / f"{keep}.laz").classification)
+        assert (after[own] == 2).sum() > 40, keep
+    from fgcloud.classes import parse_codes
+    from fgcloud.ground.stage import GroundRun
+
+    assert "7,9,17,18,64-255" in " ".join(invoke("ground", "--help").output.split())  # the CLI's default ...
+    assert parse_codes("7,9,17,18,64-255") == GroundRun().keep_classes  # ... is the library's
+
+
+def test_keep_classes_ranges():
+    from fgcloud.classes import parse_codes
+    from fgcloud.errors import OptionError
+
+    assert parse_codes("7, 9,64-66") == (7, 9, 64, 65, 66)
+    assert parse_codes("none") == ()
+    for bad in ("66-64", "64-256", "64-", "-3"):
+        with pytest.raises(OptionError, match="--keep-classes"):
+            parse_codes(bad)

@@ -67,7 +67,9 @@ def ground_cmd(
     threshold: Annotated[float, typer.Option("--threshold", help="Metres from the DTM for a point to be ground.")] = 0.5,
     scalar: Annotated[float, typer.Option("--scalar", help="Extra threshold, metres per unit of DTM slope.")] = 1.25,
     keep_classes: Annotated[str, typer.Option("--keep-classes", help="Codes never made ground: noise (7, 18), "
-                                              "water (9), bridge deck (17); 'none' for none.")] = "7,9,17,18",
+                                              "water (9), bridge deck (17) and the producer's own codes 64-255 "
+                                              "(ASPRS: user definable); a list given replaces them all (7,18: only "
+                                              "noise); 'none' for none.")] = "7,9,17,18,64-255",
 ) -> None:
     """Ground points (SMRF on one DTM raster per cloud) and height above ground, streamed.
 

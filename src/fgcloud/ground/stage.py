@@ -7,8 +7,9 @@ cannot depend on tiling or chunking (tested).
 
 Classification: ground points become 2; points that were 2 and are not ground become 1
 (unclassified); every other point keeps its class. Points of ``keep_classes`` (noise 7 and 18,
-water 9 and bridge deck 17 by default) are never made ground, and neither is a return that is not the last of its pulse (a
-pulse that went on after it did not stop on the ground; PDAL's SMRF default too).
+water 9, bridge deck 17 and the producer's own codes 64-255 by default) are never made ground, and neither is a
+return that is not the last of its pulse (a pulse that went on after it did not stop on the ground; PDAL's SMRF
+default too).
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ from fgcloud.tiling.engine import convert_records
 from fgcloud.tiling.tiled import Progress, TiledCloud, to_block
 
 GROUND, UNCLASSIFIED = 2, 1
+#: ASPRS LAS 1.4 leaves codes 64-255 "user definable": a producer's own classes (IGN LiDAR HD: 64-67, artefacts,
+#: virtual points, other buildings), whose meaning a ground filter cannot know, so it never overwrites them
+USER_CODES = tuple(range(64, 256))
+#: noise (7, 18), water (9), bridge deck (17) and the producer's codes: never made ground unless the user says so
+KEEP_CLASSES = (7, 9, 17, 18, *USER_CODES)
 HAG_DIM = "height_above_ground"
 
 
@@ -39,7 +45,8 @@ class GroundRun:
     #: ``ferry``): in the file's z unit, on its z scale and offset; x, y and every other attribute unchanged
     hag_as_z: bool = False
     classify: bool = True  # set classification (else only --hag)
-    keep_classes: tuple[int, ...] = (7, 9, 17, 18)  # noise, water, bridge deck: never made ground
+    #: never made ground (default KEEP_CLASSES); a list given replaces the default whole: (7, 18) keeps only noise
+    keep_classes: tuple[int, ...] = KEEP_CLASSES
     force: bool = False
     tmp_dir: str | None = None
 
