@@ -5,10 +5,13 @@ from __future__ import annotations
 import laspy
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from fgcloud.cli.main import app
 from fgcloud.errors import InputError
 from fgcloud.io import open_cloud
-from tests.conftest import FIXTURES, SHARED, shared_files
+from fgcloud.io.layout import check_stream_header
+from tests.conftest import FIXTURES, SHARED, shared, shared_files
 
 READABLE_SHARED = [
     p for p in shared_files("**/*.la[sz]")
@@ -126,3 +129,20 @@ def test_crs_units():
     degrees = open_cloud(FIXTURES / "no-points.las").crs
     assert degrees.geographic and degrees.metres_per_unit is None
     assert open_cloud(FIXTURES / "test_noepsg_043500_629205_IGN69.laz").crs.assumed_metres
+
+
+@pytest.mark.parametrize("byte", [99, 35, 0x80 | 35, 0xC0 | 11])
+def test_a_point_format_outside_0_to_10_is_named_as_the_header_holds_it(tmp_path, byte):
+    """A header whose point format byte is 99 was reported as "point format 35" (the byte less LAZ's
+    compression bits 6 and 7): the one line now gives the byte itself, for a file and for stdin."""
+    data = bytearray(shared("als/pdal/warsaw_small.las").read_bytes())
+    assert data[104] == 3
+    data[104] = byte
+    bad = tmp_path / "pf.las"
+    bad.write_bytes(bytes(data))
+    res = CliRunner().invoke(app, ["stats", str(bad)])
+    err = res.stderr.strip()
+    assert res.exit_code == 2 and len(err.splitlines()) == 1, err
+    assert f"{bad}: point format {byte} " in err and "0 to 10" in err, err
+    with pytest.raises(InputError, match=rf"^<stdin>: .*point format {byte} "):
+        check_stream_header(bytes(data[:375]), "<stdin>")

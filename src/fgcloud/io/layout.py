@@ -404,6 +404,15 @@ def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: i
 MAX_STREAM_POINTS = 10**12
 
 
+def _check_format_byte(fmt_byte: int, name: str) -> None:
+    """The header's point format byte names one of formats 0 to 10, plus LAZ's compression bit 7 (or bit 6, of
+    early LAZ writers). The refusal gives the byte as the header holds it: the format less those bits (99 read
+    as 35) names a number the file never held."""
+    if fmt_byte & 0x3F > 10:
+        raise InputError(f"{name}: point format {fmt_byte} in its header is not supported (0 to 10 are; a LAZ "
+                         "file adds 128 to them)")
+
+
 def check_stream_header(head: bytes, name: str) -> None:
     """The fixed header of a LAS stream (``head``: its first 227 bytes, 375 for LAS 1.4) checked before
     the stream is copied to disk, so that ``LASF`` and then anything (zeros) is refused at once instead
@@ -427,9 +436,10 @@ def check_stream_header(head: bytes, name: str) -> None:
     if offset < header_size + n_vlrs * VLR_HEADER_BYTES:
         raise InputError(f"{name}: corrupt header: points start at byte {offset}, before the end of the header "
                          f"({header_size} bytes) and its {n_vlrs} VLRs")
-    if point_format > 10 or record_length < RECORD_BYTES[point_format]:
+    _check_format_byte(head[104], name)
+    if record_length < RECORD_BYTES[point_format]:
         raise InputError(f"{name}: corrupt header: point format {point_format} with records of {record_length} "
-                         "bytes (formats 0 to 10, each at least its standard size)")
+                         "bytes (each format at least its standard size)")
     if count > MAX_STREAM_POINTS:
         raise InputError(f"{name}: corrupt header: declares {count:,} points (at most {MAX_STREAM_POINTS:,} are read)")
 
@@ -464,10 +474,9 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
     if n_vlrs * VLR_HEADER_BYTES > room:
         raise InputError(f"{name}: corrupt header: claims {n_vlrs} VLRs but only {room} bytes lie between header "
                          "and points")
+    _check_format_byte(fmt_byte, name)
     compressed = bool(fmt_byte & 0xC0)
     point_format = fmt_byte & 0x3F
-    if point_format > 10:
-        raise InputError(f"{name}: point format {point_format} is not supported (0 to 10 are)")
     if FORMAT_SINCE[point_format] > minor:
         raise InputError(f"{name}: corrupt header: point format {point_format} needs LAS 1.{FORMAT_SINCE[point_format]} "
                          f"or later, the header says 1.{minor}")
