@@ -161,3 +161,32 @@ def test_every_numeric_option_of_every_command_has_a_range():
                 if param.name not in RANGES.get(command, {}):
                     unchecked.append(f"{command} {param.name}")
     assert not unchecked, unchecked
+
+
+@pytest.mark.parametrize("value, words", [
+    ("[0.5]", "one value, not a list"),
+    ("[0.2, 0.9]", "one value, not a list"),  # the last one was taken, silently
+    ('"0.5"', "a number"),
+    ("true", "a number"),
+    ("nan", "a number"),
+    ("inf", "a number"),
+    ("2.0", "out of range; valid: 0 to 1"),
+    ("-0.5", "out of range; valid: 0 to 1"),
+])
+def test_pipeline_forest_weight_that_is_not_a_number_in_0_1(tmp_path, tiny_weights, value, words):
+    """``forest_weight = [0.5]`` (or "0.5", or [0.2, 0.9]) in a pipeline TOML ran as --forest-weight 0.5 (0.9);
+    true, nan and 2.0 were refused without the file's name. Each is one line naming the file and the key."""
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[[stage]]\nname = "segment"\nweights = "{tiny_weights}"\nforest_weight = {value}\n')
+    one_line_error(invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las"), str(toml), "forest_weight",
+                   words)
+
+
+def test_pipeline_values_of_the_right_type_still_run(tmp_path, tiny_weights):
+    """Numbers where a text option takes them (noise_class = 18, radius = 1.5) and integers for floats are
+    still taken as the command line would take them."""
+    toml = tmp_path / "p.toml"
+    toml.write_text('[[stage]]\nname = "filter"\nradius = 1.5\nnoise_class = 18\nsigma = 3\n'
+                    f'[[stage]]\nname = "segment"\nweights = "{tiny_weights}"\nforest_weight = 0\n')
+    res = invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las", "-q")
+    assert res.exit_code == 0, res.output

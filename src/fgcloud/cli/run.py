@@ -37,8 +37,9 @@ fgcloud run --pipeline pipeline.toml city.laz -o labels.laz
 
 Each STAGE (below) takes the options of the command of that name (fgcloud STAGE --help) but the run options
 (the options below), which come before the first stage. --pipeline FILE gives the stages instead: a TOML list
-of [[stage]] tables, each its name (name = "filter") and its options by their long names (keep_classes =
-"7,18").
+of [[stage]] tables, each its name (name = "filter") and its options by their long names, one value of the
+option's type each (radius = 1.5, split_vegetation = false, keep_classes = "7,18"; a list or a quoted number
+where a number goes is refused).
 """
 
 PipelineOpt = Annotated[Optional[str], typer.Option("--pipeline", metavar="FILE", help="The stages from a TOML "
@@ -162,6 +163,8 @@ def pipeline_file(path: str, commands: dict) -> list[tuple[str, dict]]:
     """``--pipeline FILE.toml``: [[stage]] tables, each a command name and its options by long name."""
     import tomllib
 
+    from fgcloud.limits import check as check_ranges
+
     try:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
@@ -185,6 +188,9 @@ def pipeline_file(path: str, commands: dict) -> list[tuple[str, dict]]:
             if param is None or not param.opts or not param.opts[0].startswith("-"):
                 raise OptionError(f"--pipeline {path}: {name} has no option {key!r}")
             long = next((o for o in param.opts if o.startswith("--")), param.opts[0])
+            why = toml_value_problem(param, value, long)
+            if why:
+                raise OptionError(f"--pipeline {path}: stage {k + 1} ({name}): {key} = {toml_text(value)}: {why}")
             if isinstance(value, bool):
                 if value:
                     args.append(long)
@@ -193,10 +199,58 @@ def pipeline_file(path: str, commands: dict) -> list[tuple[str, dict]]:
             else:
                 for v in value if isinstance(value, list) else [value]:
                     args += [long, str(v)]
-        out.append((name, stage_params(name, args, commands)))
+        try:  # the stage's own parser and ranges, with the file's name on the line
+            params = stage_params(name, args, commands)
+            check_ranges(name, params)
+        except OptionError as exc:
+            raise OptionError(f"--pipeline {path}: stage {k + 1} ({name}): {exc}") from None
+        out.append((name, params))
     if not out:
         raise OptionError(f"--pipeline {path}: no [[stage]] table")
     return out
+
+
+def toml_value_problem(param, value, long: str) -> str | None:
+    """Why a pipeline TOML value cannot be the value of option ``param`` (``long``), or None. The values become
+    command-line text, so without this ``forest_weight = [0.5]`` ran as ``--forest-weight 0.5``, ``[0.2, 0.9]`` as
+    its last item and ``"0.5"`` as a number: a TOML file says what type it means, and a wrong one is refused."""
+    if not isinstance(value, list):
+        return _toml_item_problem(param, value, long)
+    if not param.multiple:
+        return f"{long} takes one value, not a list"
+    return next((why for v in value if (why := _toml_item_problem(param, v, long))), None)
+
+
+def _toml_item_problem(param, value, long: str) -> str | None:
+    import math
+
+    if param.is_flag:
+        return None if isinstance(value, bool) else f"{long} is a switch: true or false"
+    if isinstance(value, (list, dict)):
+        return f"{long} takes one value, not a list or table"
+    kind = param.type_descriptor.annotation  # Optional[float] -> float
+    if kind in (int, float):
+        number = (int,) if kind is int else (int, float)
+        if (isinstance(value, bool) or not isinstance(value, number)
+                or (isinstance(value, float) and not math.isfinite(value))):
+            return f"{long} takes {'a whole number' if kind is int else 'a number'}, unquoted"
+    elif isinstance(value, bool):
+        return f"{long} takes a value, not true or false"
+    return None  # a text option: text, or a number as it is written (radius = 1.5, noise_class = 18)
+
+
+def toml_text(value) -> str:
+    """A TOML value as it is written in the file (``[0.5]``, ``"0.5"``, ``true``, ``nan``)."""
+    import json
+    import math
+
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if value != value else ("inf" if value > 0 else "-inf")
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_text(v) for v in value) + "]"
+    return json.dumps(value) if isinstance(value, str) else str(value)
 
 
 def split_stages(args: list[str]) -> list[tuple[str, list[str]]]:
