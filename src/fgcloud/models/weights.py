@@ -3,7 +3,9 @@
 A checkpoint is read with ``torch.load(weights_only=True)``: only tensors and plain data (dicts,
 lists, strings, numbers) are unpickled, so a crafted file cannot run code; anything else is
 refused with one line. Loading is strict: the architecture is rebuilt from the config stored in the file, and every
-tensor must match. When fine-tuning to a different class count (``strict_head=False``), the
+tensor must match. A checkpoint is first opened as a memory map, so that its keys, the place of every tensor and
+the tensors' total size (``tensor_budget``) are checked before any tensor's bytes are read: junk of any size is
+refused, not loaded and then ignored. When fine-tuning to a different class count (``strict_head=False``), the
 classification layers (per-stage heads, fusion, scene head) are left freshly initialised and
 every other tensor must match.
 """
@@ -20,6 +22,11 @@ from fgcloud.models.fgnet import FGNet, FGNetConfig
 
 HEAD_PREFIXES = ("heads.", "fuse.", "scene_head.")
 FORMAT = "fgcloud-fgnet-1"
+#: the keys of a checkpoint: save_checkpoint's own, the training loop's metadata and resume state, the forest
+CHECKPOINT_KEYS = frozenset({"format", "model", "config", "class_map", "optimizer", "rng", "swa_sum", "forest",
+                             "train_config", "history", "epoch", "best", "inputs", "training_data", "swa", "note"})
+#: the keys whose tables hold tensors; a tensor anywhere else is junk
+TENSOR_KEYS = frozenset({"model", "optimizer", "rng", "swa_sum", "forest"})
 
 
 def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, optimizer=None,
@@ -36,6 +43,9 @@ def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, o
 
     # plain data only, so that weights_only loading accepts it (tuples become lists)
     meta = json.loads(json.dumps(meta, default=str))
+    unknown = sorted((set(meta) | set(extra or {})) - CHECKPOINT_KEYS)
+    if unknown:  # read_checkpoint refuses keys it does not know: a file written here must read back
+        raise ValueError(f"internal error: checkpoint key {unknown[0]!r} is not one read_checkpoint takes")
     state = {"format": FORMAT, "model": model.state_dict(), "config": json.loads(json.dumps(model.cfg.to_dict())),
              "class_map": class_map.to_dict(), **meta}
     if optimizer is not None:
@@ -49,8 +59,10 @@ def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, o
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """The checkpoint's contents, unpickled with ``weights_only=True`` (no code can run)."""
+    """The checkpoint's contents, unpickled with ``weights_only=True`` (no code can run), refused with one line
+    when its keys, the place of its tensors or their size are not those of an fgcloud checkpoint."""
     import pickle
+    import zipfile
 
     p = Path(path)
     if not p.exists():
@@ -59,7 +71,9 @@ def read_checkpoint(path: str | Path) -> dict:
         raise InputError(f"{path}: is a directory, not a weights file")
     _check_archive(p)
     try:
-        state = torch.load(p, map_location="cpu", weights_only=True)
+        # a zip checkpoint (every torch.save since 1.6) as a memory map: its tensors' sizes are known without
+        # reading their bytes; a legacy file is read whole (its tensors are no larger than the file)
+        state = torch.load(p, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(p))
     except pickle.UnpicklingError:
         raise InputError(f"{path}: refused: the file holds Python objects other than tensors and plain data "
                          "(fgcloud never runs code from a weights file)") from None
@@ -71,7 +85,97 @@ def read_checkpoint(path: str | Path) -> dict:
     for key in ("model", "config", "class_map"):
         if not isinstance(state.get(key), dict):
             raise InputError(f"{path}: not an fgcloud FG-Net weights file (no {key!r} table)")
+    why = junk(state)
+    if why:
+        raise InputError(f"{path}: refused: {why}")
+    _read_tensors(state)
     return state
+
+
+def _walk(obj):
+    """Every (container, key, value) in nested dicts, lists and tuples, without recursion (a hostile file may
+    nest deeper than Python's stack)."""
+    stack = [obj]
+    while stack:
+        node = stack.pop()
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for key, value in items:
+            yield node, key, value
+            if isinstance(value, (dict, list, tuple)):
+                stack.append(value)
+
+
+def _tensors(obj) -> list[torch.Tensor]:
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    return [v for _, _, v in _walk(obj) if isinstance(v, torch.Tensor)] if isinstance(obj, (dict, list, tuple)) else []
+
+
+def tensor_budget(model_bytes: int, forest_nodes: int, classes: int) -> int:
+    """The most tensor bytes a checkpoint of a model with ``model_bytes`` of weights and buffers may hold: the
+    weights (1x), Adam's two moments (2x) and SWA's float64 running sums (2x) of a training run's last.pt, 1x
+    spare; a forest of ``forest_nodes`` nodes (its node arrays: int8 feature, float32 threshold, int32 child,
+    at most a row of uint8 class probabilities a node, int64 tree roots); 1 MiB for the random generators'
+    states and Adam's step counters."""
+    from fgcloud.models.forest import MAX_NODES, MAX_TREES
+
+    nodes = min(forest_nodes, MAX_NODES)
+    return 6 * model_bytes + nodes * (1 + 4 + 4 + classes) + MAX_TREES * 8 + (1 << 20)
+
+
+def junk(state: dict) -> str | None:
+    """Why ``state`` (tensors on a memory map: only their sizes are looked at) is not an fgcloud checkpoint's
+    contents, or None: a key it does not have, a tensor outside the tables that hold them, weights that are not
+    exactly those of its stored model config, or more tensor bytes than ``tensor_budget``."""
+    from fgcloud.models.forest import ARRAYS
+
+    unknown = sorted(str(k) for k in set(state) - CHECKPOINT_KEYS)
+    if unknown:
+        return f"key {unknown[0]!r} is not one an fgcloud checkpoint has ({len(unknown)} unknown)"
+    for key in sorted(set(state) - TENSOR_KEYS):
+        if _tensors(state[key]):
+            return f"a tensor under {key!r}, which holds plain data in an fgcloud checkpoint"
+    forest = state.get("forest")
+    if isinstance(forest, dict):
+        odd = sorted(str(k) for k, v in forest.items() if k not in dict(ARRAYS) and _tensors(v))
+        if odd:
+            return f"a tensor under 'forest' {odd[0]!r}, not one of the forest's arrays"
+    try:
+        cfg = FGNetConfig.from_dict(state["config"])
+        with torch.device("meta"):  # shapes only: nothing is allocated, whatever the config says
+            expected = FGNet(cfg).state_dict()
+    except Exception as exc:
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return f"weights do not fit their stored model config ({message[:200]})"
+    weights = state["model"]
+    unknown = [str(k) for k in weights if k not in expected]
+    missing = [k for k in expected if k not in weights]
+    wrong = [k for k in expected if k in weights and (not isinstance(weights[k], torch.Tensor)
+                                                      or weights[k].shape != expected[k].shape)]
+    if unknown or missing or wrong:
+        what = (f"{len(unknown)} unknown (e.g. {unknown[0]!r})" if unknown else f"{len(missing)} missing (e.g. "
+                f"{missing[0]!r})" if missing else f"{len(wrong)} not a tensor of the config's shape (e.g. {wrong[0]!r})")
+        return f"weights do not fit their stored model config: {what}"
+    storages = {}  # tensors sharing a storage count once; a view counts its whole storage (torch.save writes it)
+    for t in _tensors(state):
+        s = t.untyped_storage()
+        storages[(s.data_ptr(), s.nbytes())] = s.nbytes()
+    total = sum(storages.values())
+    model_bytes = sum(t.numel() * t.element_size() for t in expected.values())
+    feature = forest.get("feature") if isinstance(forest, dict) else None
+    budget = tensor_budget(model_bytes, feature.numel() if isinstance(feature, torch.Tensor) else 0, cfg.num_classes)
+    if total > budget:
+        return (f"{total:,} bytes of tensors, more than the {budget:,} its model config allows (6 x its "
+                f"{model_bytes:,} bytes of weights, its forest's arrays and 1 MiB)")
+    return None
+
+
+def _read_tensors(state: dict) -> None:
+    """Copy the checked tensors off the memory map, in place: a weights file rewritten in place later must not
+    change (or, truncated, crash) a model or forest built from it."""
+    for container, key, value in list(_walk(state)):
+        if isinstance(value, torch.Tensor) and not isinstance(container, tuple):
+            container[key] = value.clone()
 
 
 def _check_archive(path: Path) -> None:
