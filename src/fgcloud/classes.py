@@ -140,6 +140,11 @@ def class_sources() -> dict[str, dict[int, str]]:
     return {**SOURCE_CODES, **source_codes()}
 
 
+#: ASPRS LAS 1.4 leaves codes 64-255 "user definable": a producer's own classes (IGN LiDAR HD: 64-67, artefacts,
+#: virtual points, other buildings), whose meaning no stage can know, so none overwrites them by default
+USER_CODES = tuple(range(64, 256))
+
+
 def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, ...]:
     """Class codes from an option's comma-separated text (``"2,6"``, with ranges: ``"7,18,64-255"``); () for None
     (not given) or ``"none"``. An empty text is refused: ``--keep-classes "$CODES"`` with CODES unset would drop a

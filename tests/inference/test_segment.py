@@ -198,3 +198,22 @@ def test_noise_keeps_its_class_by_default(tmp_path, tiny_weights):
     assert np.array_equal(out["default"][noise], cls[noise])
     assert not np.isin(out["none"][noise], (7, 18)).any()  # the network's classes only
     assert np.array_equal(out["default"][~noise], out["none"][~noise])
+
+
+def test_a_producers_own_codes_keep_their_class_by_default(tmp_path, tiny_weights):
+    """IGN's artefacts (65) and other user-definable codes (64-255) mean what the producer says: ``segment``
+    leaves them, as it leaves noise, unless a ``--keep-classes`` list leaves them out."""
+    src = shared("als/ign/test_semis_2021_0382_6565_LA93_IGN69_cropped.laz")  # 89 points of 65, 7 of 67
+    cls = np.asarray(laspy.read(src).classification)
+    own = cls >= 64
+    assert own.sum() == 96
+    out = {}
+    for name, extra in (("default", []), ("noise", ["--keep-classes", "7,18"])):
+        path = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(src), "-o", str(path), "-w", str(tiny_weights), "--device", "cpu",
+                                  "-q", *extra])
+        assert res.exit_code == 0, res.output
+        out[name] = np.asarray(laspy.read(path).classification)
+    assert np.array_equal(out["default"][own], cls[own])
+    assert (out["noise"][own] < 64).all()
+    assert np.array_equal(out["default"][~own], out["noise"][~own])

@@ -35,8 +35,9 @@ def segment_cmd(
     forest_weight: Annotated[Optional[float], typer.Option("--forest-weight", help="The share of the checkpoint's "
                              "forest in each point's probabilities (default: the checkpoint's, 0.5 for the shipped "
                              "default; 0: the network alone; 1: the forest alone, the network not run).")] = None,
-    keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched (the "
-                                              "network has no noise class); 'none' relabels every point.")] = "7,18",
+    keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched: noise "
+                                              "(the network has no noise class) and a producer's own codes 64-255; "
+                                              "a list replaces the default; 'none' relabels every point.")] = "7,18,64-255",
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
     bridges: Annotated[bool, typer.Option("--bridges", help="Bridge decks (17) among the points the model calls "
                                           "building: level with the ground at both ends, 2 m above the terrain "

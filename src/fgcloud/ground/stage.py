@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
+from fgcloud.classes import USER_CODES
 from fgcloud.errors import OptionError
 from fgcloud.ground.dtm import LOWEST, Dtm, GroundConfig, RasterGrid, build_dtm
 from fgcloud.io import PointCloud
@@ -28,9 +29,6 @@ from fgcloud.tiling.engine import convert_records
 from fgcloud.tiling.tiled import Progress, TiledCloud, to_block
 
 GROUND, UNCLASSIFIED = 2, 1
-#: ASPRS LAS 1.4 leaves codes 64-255 "user definable": a producer's own classes (IGN LiDAR HD: 64-67, artefacts,
-#: virtual points, other buildings), whose meaning a ground filter cannot know, so it never overwrites them
-USER_CODES = tuple(range(64, 256))
 #: noise (7, 18), water (9), bridge deck (17) and the producer's codes: never made ground unless the user says so
 KEEP_CLASSES = (7, 9, 17, 18, *USER_CODES)
 HAG_DIM = "height_above_ground"

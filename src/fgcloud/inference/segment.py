@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgcloud.choices import WriteMode, values
+from fgcloud.classes import USER_CODES
 from fgcloud.errors import ImplausibleLabels, OptionError, OutputError
 from fgcloud.ground.stage import last_return
 from fgcloud.inference.backends import BACKENDS
@@ -74,7 +75,9 @@ class SegmentRun:
     min_confidence: float = 0.0
     #: the checkpoint forest's share of the probabilities (None: the checkpoint's; 0: network alone; 1: forest alone)
     forest_weight: float | None = None
-    keep_classes: tuple[int, ...] = (7, 18)  # noise keeps its class: the network has no noise class
+    #: noise keeps its class (the network has none), and so do a producer's own codes 64-255 (IGN's artefacts 65,
+    #: virtual points 66): a model cannot know what they mean
+    keep_classes: tuple[int, ...] = (7, 18, *USER_CODES)
     split_vegetation: bool = True
     workers: int = 1
     prefetch: int = 2
