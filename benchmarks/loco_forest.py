@@ -17,6 +17,7 @@ Training-file features are cached in ``--cache`` (one .npz per file and DTM sett
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
@@ -106,6 +107,8 @@ def main() -> None:
     ap.add_argument("--trees", type=int, default=None, help="keep the forest's first TREES trees (E32: 32)")
     ap.add_argument("--channel-dropout", action="store_true",
                     help="fit the forest with the recipe config's single_return / intensity_drop (F', E', G')")
+    ap.add_argument("--network-no-intensity", action="store_true",
+                    help="the network reads every tile without intensity, the forest with it (candidate I)")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     loco = json.loads(args.loco.read_text())
@@ -125,6 +128,8 @@ def main() -> None:
             forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout)
             if args.trees:
                 forest = forest.first_trees(args.trees)
+            if args.network_no_intensity:
+                forest = dataclasses.replace(forest, network_without=("intensity",))
             t_fit = time.perf_counter() - t0
             predictor = BothPredictor(model, class_map, "cpu", ground=dict(ground or {}), forest=forest)
             held = [rows[f["file"]] for f in loco[c]["network"]["files"]]

@@ -432,3 +432,52 @@ def test_the_gate_report_is_off_where_the_gate_cannot_weigh(sample_features):
         pred = Predictor(None, DEFAULT_CLASS_MAP, forest=replace(forest, weight=weight))
         pred.gate_weights.append((10, max(weight, 0.5)))
         assert pred.gate_report()["gate"] is on, weight
+
+
+@pytest.mark.parametrize("value", ["intensity", ["returns"], [1], {"intensity": 1}])
+def test_network_without_takes_only_a_list_of_known_channels(tiny_weights, sample_features, value):
+    table = small_forest(sample_features).to_state()
+    table["network_without"] = value
+    with pytest.raises(InputError, match="network_without"):
+        Forest.from_state(table)
+
+
+def test_network_without_intensity_hides_it_from_the_network_only(tiny_weights, sample_features):
+    """``Forest.network_without``: the network reads the tile as a sensor without intensity would give it, the
+    forest reads the intensity (docs/model-selection.md, "The network without intensity")."""
+    import dataclasses
+
+    from fgcloud.inference.predict import Predictor, predict_tiles
+    from fgcloud.io import open_cloud
+    from fgcloud.tiling.tiled import TiledCloud
+    from fgcloud.workdir import WorkFolder
+
+    model, cmap, state = load_model(tiny_weights)
+    plain = small_forest(sample_features)
+    blind = dataclasses.replace(plain, network_without=("intensity",))
+    assert Forest.from_state(blind.to_state()).network_without == ("intensity",)
+    assert "network_without" not in plain.to_state()  # forests saved before it read as before
+
+    def run(forest, zero_intensity=False):
+        out = {}
+        with WorkFolder() as work, TiledCloud.build([open_cloud(str(SAMPLE))], work, tile_points=500_000) as tiled:
+            pred = Predictor(model, cmap, "cpu", ground={}, forest=forest)
+            pred.attach(tiled)
+            original = pred.prepare_tile
+            if zero_intensity:  # the reference: the whole tile's intensity 0 for both
+                def prepare_tile(core, halo):
+                    core, halo = core.copy(), halo.copy()
+                    core["intensity"], halo["intensity"] = 0, 0
+                    return original(core, halo)
+                pred.prepare_tile = prepare_tile
+            for index, probs in predict_tiles(pred, tiled.tiles):
+                out.update(zip(index.tolist(), probs, strict=True))
+        return np.array([out[i] for i in sorted(out)])
+
+    net_alone = dataclasses.replace(plain, weight=0.0)
+    forest_alone = dataclasses.replace(plain, weight=1.0)
+    # the network's share: that of a tile without intensity; the forest's: that of the tile as it is
+    np.testing.assert_allclose(run(dataclasses.replace(blind, weight=0.0)), run(net_alone, zero_intensity=True),
+                               atol=1e-6)
+    np.testing.assert_allclose(run(dataclasses.replace(blind, weight=1.0)), run(forest_alone), atol=1e-6)
+    assert not np.allclose(run(net_alone), run(net_alone, zero_intensity=True), atol=1e-3)  # intensity matters

@@ -114,6 +114,10 @@ class Predictor:
             t = time.perf_counter()
             prepared.forest_probs = self.forest.predict_proba(prepared.features[: len(core)])
             self.timings["forest"] = self.timings.get("forest", 0.0) + time.perf_counter() - t
+            if "intensity" in self.forest.network_without:  # as training's intensity dropout gives it the tile
+                from fgcloud.models.inputs import INTENSITY_COLUMN
+
+                prepared.features[:, INTENSITY_COLUMN] = 0.0
         return prepared, len(core)
 
     def gate_report(self) -> dict:

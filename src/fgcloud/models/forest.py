@@ -38,6 +38,11 @@ ARRAYS = (("feature", np.int8), ("threshold", np.float32), ("right", np.int32), 
           ("roots", np.int64))
 
 
+#: channels ``Forest.network_without`` may hide from the network (docs/model-selection.md, "The network without
+#: intensity"): each is a feature column the network's training drops on some crops
+NETWORK_WITHOUT = ("intensity",)
+
+
 @dataclass(frozen=True)
 class Forest:
     feature: np.ndarray
@@ -54,6 +59,8 @@ class Forest:
     meta: dict | None = None
     #: the agreement gate (``gated_weight``): on a tile where the two models disagree, the forest's share grows
     gate: bool = False
+    #: input channels the network beside it reads as absent (``NETWORK_WITHOUT``); the forest reads them all
+    network_without: tuple[str, ...] = ()
 
     @property
     def n_trees(self) -> int:
@@ -109,7 +116,8 @@ class Forest:
                 "right": torch.from_numpy(self.right), "leaf_value": torch.from_numpy(self.leaf_value),
                 "roots": torch.from_numpy(self.roots), "classes": list(self.classes), "feature_set": self.feature_set,
                 "n_features": int(self.n_features), "weight": float(self.weight), "gate": bool(self.gate),
-                "meta": dict(self.meta or {})}
+                "meta": dict(self.meta or {}), **({"network_without": list(self.network_without)}
+                                                  if self.network_without else {})}
 
     @classmethod
     def from_state(cls, table, source: str = "the weights file") -> Forest:
@@ -151,8 +159,12 @@ class Forest:
         meta = table.get("meta") or {}
         if not isinstance(meta, dict):
             raise bad(f"its meta is a {type(meta).__name__}, not a table")
+        without = table.get("network_without", [])
+        if not isinstance(without, (list, tuple)) or not set(map(str, without)) <= set(NETWORK_WITHOUT) \
+                or not all(isinstance(c, str) for c in without):
+            raise bad(f"network_without {without!r}: a list of {', '.join(NETWORK_WITHOUT)}")
         forest = cls(arrays["feature"], arrays["threshold"], arrays["right"], arrays["leaf_value"], arrays["roots"],
-                     classes, feature_set, n_features, weight, dict(meta), gate)
+                     classes, feature_set, n_features, weight, dict(meta), gate, tuple(without))
         why = forest.problem()
         if why:
             raise bad(why)

@@ -46,6 +46,9 @@ FEATURE_SETS = {
     "v3": ("intensity", "return_ratio", "num_returns", "hag", "linearity", "planarity", "scattering",
            "verticality", "z_range", "above_nbr_min"),
 }
+#: the intensity's column in every feature set (what training's intensity dropout sets to 0)
+INTENSITY_COLUMN = 0
+assert all(names[INTENSITY_COLUMN] == "intensity" for names in FEATURE_SETS.values())
 #: feature sets whose ``hag`` is the height above the DTM (``prepare(..., hag=...)``)
 DTM_FEATURE_SETS = ("v3",)
 HAG_CELL = 10.0
