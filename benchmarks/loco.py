@@ -216,9 +216,15 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--resume", action="store_true", help="skip the folds the JSON already holds")
     ap.add_argument("--verbose", action="store_true", help="the training's own log lines")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="a recipe change to judge (training settings, e.g. intensity_drop=0.5; use its own --runs)")
     args = ap.parse_args()
     rows = pool()
     recipe = load_config(RECIPE_CONFIG)
+    if args.set:
+        changes = {k: type(getattr(recipe, k))(v) for k, v in (item.split("=", 1) for item in args.set)}
+        recipe = replace(recipe, **changes)
+        print(f"recipe changes: {changes}", flush=True)
     forest = ForestFeatures(recipe)
     results = json.loads(args.json.read_text()) if args.resume and args.json and args.json.exists() else {}
     t0 = time.perf_counter()
@@ -230,6 +236,7 @@ def main() -> None:
             if args.json:
                 args.json.write_text(json.dumps(results, indent=1))
     results["_run"] = {"command": " ".join(sys.argv), "epochs": args.epochs, "recipe": str(RECIPE_CONFIG.name),
+                       "recipe_changes": args.set,
                        "pool": str(POOL_CONFIG.name), "seconds": round(time.perf_counter() - t0, 1),
                        "object_code": OBJECT_CODE}
     if args.json:
