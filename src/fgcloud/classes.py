@@ -156,9 +156,12 @@ def parse_codes(text: str | None, option: str = "--keep-classes") -> tuple[int, 
     out: list[int] = []
     try:
         for part in (c.strip() for c in text.split(",")):
-            if not part:
-                continue
+            if not part:  # "$A,$B" with both unset, or a stray comma: a code missing, not "no code"
+                raise OptionError(f"{option} {text!r}: an empty item between commas; give class codes (e.g. 7,18 "
+                                  "or 64-255) or 'none'")
             low, dash, high = part.partition("-")
+            if not all(p.strip().isascii() and p.strip().isdigit() for p in ((low, high) if dash else (part,))):
+                raise ValueError(part)  # int() reads '١٧' and '１７' too: codes are ASCII digits
             first, last = (int(low), int(high)) if dash else (int(part), int(part))
             if first > last:
                 raise OptionError(f"{option} {text!r}: range {part} runs backwards (write {last}-{first})")

@@ -181,3 +181,7 @@ def test_keep_classes_ranges():
     for bad in ("66-64", "64-256", "64-", "-3"):
         with pytest.raises(OptionError, match="--keep-classes"):
             parse_codes(bad)
+    # "$A,$B" with both unset is ",": it silently meant none (a reviewer's finding); non-ASCII digits were read
+    for bad in (",", " , ", "7,,18", "7,", "\uff11\uff17", "\u0667"):
+        with pytest.raises(OptionError, match="--keep-classes"):
+            parse_codes(bad)

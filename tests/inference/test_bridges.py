@@ -108,7 +108,7 @@ def _segment(src, out, *extra):
 
 def test_the_dutch_harbour_structures_are_found(tmp_path):
     """Laserchicken's AHN3 at Den Oever: 32,151 class-26 points (civil structures: quays, a lock). With
-    --bridges, 5,834 of them become 17, and no other point does (benchmarks/results/bridges_v2.json)."""
+    --bridges, 5,932 of them become 17, and no other point does (benchmarks/results/bridges_v2.json)."""
     src = shared("als/nl/laserchicken/AHN3.laz")
     truth = np.asarray(laspy.read(src).classification)
     las, rep = _segment(src, tmp_path / "b.laz", "--bridges")
@@ -171,3 +171,32 @@ def test_tiles_find_the_deck_of_the_whole_cloud(tmp_path, tile_points):
         rep = mark_bridges(tiled, column, names, _Terrain(tiled.origin))
     np.testing.assert_array_equal(column == names.index("bridge"), deck)
     assert rep["points"] == int(deck.sum())
+
+
+@pytest.mark.slow
+def test_the_rule_on_fixed_labels_does_not_depend_on_the_tiling(tmp_path):
+    """The same predictions, judged in one tile or in 17: the same decks (a reviewer's finding: each tile's cells
+    were anchored at its own context's minimum, and 473 of Laserchicken's points moved with the tiling)."""
+    from fgcloud.ground.dtm import GroundConfig
+    from fgcloud.ground.stage import cloud_dtm
+    from fgcloud.inference.bridges import mark_bridges
+    from fgcloud.io import open_cloud
+    from fgcloud.tiling import TiledCloud
+
+    src = shared("als/nl/laserchicken/AHN3.laz")
+    las, _ = _segment(src, tmp_path / "p.laz")
+    lut = np.full(256, 255, np.uint8)
+    lut[2], lut[[3, 4, 5]], lut[6], lut[9] = 0, 1, 2, 3
+    names = ("ground", "vegetation", "building", "water", "bridge")
+    found = []
+    for tile_points in (500_000, 20_000):
+        work = tmp_path / f"w{tile_points}"
+        work.mkdir()
+        with TiledCloud([open_cloud(src)], work) as tiled:
+            tiled.decode()
+            tiled.spill(tile_points, 10.0)
+            column = lut[np.asarray(las.classification)]
+            mark_bridges(tiled, column, names, cloud_dtm(tiled, GroundConfig()))
+            found.append(column == names.index("bridge"))
+    assert found[0].sum() > 5000
+    np.testing.assert_array_equal(found[0], found[1])

@@ -129,3 +129,48 @@ def test_save_checkpoint_writes_only_keys_the_loader_takes(tmp_path):
 
     with pytest.raises(ValueError, match="'payload'"):
         save_checkpoint(tmp_path / "w.pt", create_model("fgnet-v0-small"), DEFAULT_CLASS_MAP, {"payload": 1})
+
+
+def test_a_tensor_record_cut_short_is_refused(tmp_path):
+    """On a memory map torch does not check a record against its tensor's size: the bytes after a short record
+    were read as the tensor (a reviewer's finding: the forest's thresholds, and 74 of 3,000 labels, changed)."""
+    import zipfile
+
+    src = WEIGHTS / "fgnet-v0-multi-rf.pt"
+    with zipfile.ZipFile(src) as z:
+        infos = [i for i in z.infolist() if "/data/" in i.filename]
+        victim = max(infos[:-1], key=lambda i: i.file_size)  # not the last record: the file's end would catch it
+        bad = tmp_path / "short.pt"
+        with zipfile.ZipFile(bad, "w", zipfile.ZIP_STORED) as out:
+            for i in z.infolist():
+                data = z.read(i.filename)
+                out.writestr(i.filename, data[:8] if i.filename == victim.filename else data)
+    with pytest.raises(InputError, match="short.pt: not a readable"):
+        read_checkpoint(bad)
+
+
+@pytest.mark.parametrize("kind", ["device", "fifo"])
+def test_a_device_or_a_pipe_is_not_a_weights_file(tmp_path, kind):
+    """/dev/zero as --weights grew memory without end (21 GB, then killed); a FIFO blocked for ever."""
+    import os
+
+    path = tmp_path / "w.pt"
+    if kind == "device":
+        path.symlink_to("/dev/zero")
+    else:
+        os.mkfifo(path)
+    with pytest.raises(InputError, match="not a regular file"):
+        read_checkpoint(path)
+
+
+def test_many_tiny_tensors_are_refused_before_they_are_built(tmp_path):
+    """200,000 one-float tensors fit the byte budget but cost 300 MB and 36 s to unpickle."""
+    state = read_checkpoint(SHIPPED)
+    state["optimizer"] = {"state": [torch.zeros(1) for _ in range(5000)]}
+    bad = tmp_path / "many.pt"
+    torch.save(state, bad)
+    with pytest.raises(InputError, match="5,184 tensor records, more than"):
+        read_checkpoint(bad)
+    torch.save(state, bad, _use_new_zipfile_serialization=False)  # a legacy file: counted after its read
+    with pytest.raises(InputError, match="tensors, more than"):
+        read_checkpoint(bad)

@@ -83,8 +83,12 @@ def deck_mask(x: np.ndarray, y: np.ndarray, z: np.ndarray, hag: np.ndarray, pred
     is_b = pred == building
     if is_b.sum() < MIN_CELLS:
         return out
-    ix = np.floor((x - x.min()) / cell).astype(np.int64) + 1  # +1: every neighbour index stays >= 0
-    iy = np.floor((y - y.min()) / cell).astype(np.int64) + 1
+    # cells on one lattice for the whole cloud (x, y are metres from its origin), whatever points a tile's
+    # context holds: anchored at each context's minimum, the cells (and the decks) moved with the tiling
+    ix = np.floor(x / cell).astype(np.int64)
+    iy = np.floor(y / cell).astype(np.int64)
+    ix -= ix.min() - 1  # +1: every neighbour index stays >= 0
+    iy -= iy.min() - 1
     ny = int(iy.max()) + 2
     key = ix * ny + iy
     bkeys, bz = _medians(key[is_b], z[is_b])  # (m,) building cells and their surface

@@ -25,6 +25,9 @@ FORMAT = "fgcloud-fgnet-1"
 #: the keys of a checkpoint: save_checkpoint's own, the training loop's metadata and resume state, the forest
 CHECKPOINT_KEYS = frozenset({"format", "model", "config", "class_map", "optimizer", "rng", "swa_sum", "forest",
                              "train_config", "history", "epoch", "best", "inputs", "training_data", "swa", "note"})
+#: tensors (storages) in a checkpoint: a training run's last.pt has 576 (weights, Adam's two moments and step,
+#: SWA's sums); many tiny ones cost memory and time that their bytes do not show
+MAX_TENSORS = 4096
 #: the keys whose tables hold tensors; a tensor anywhere else is junk
 TENSOR_KEYS = frozenset({"model", "optimizer", "rng", "swa_sum", "forest"})
 
@@ -61,7 +64,6 @@ def save_checkpoint(path: Path, model: FGNet, class_map: ClassMap, meta: dict, o
 def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint's contents, unpickled with ``weights_only=True`` (no code can run), refused with one line
     when its keys, the place of its tensors or their size are not those of an fgcloud checkpoint."""
-    import pickle
     import zipfile
 
     p = Path(path)
@@ -69,16 +71,35 @@ def read_checkpoint(path: str | Path) -> dict:
         raise InputError(f"{path}: no such weights file")
     if p.is_dir():
         raise InputError(f"{path}: is a directory, not a weights file")
+    if not p.is_file():  # /dev/zero reads without end, a pipe blocks: neither is a checkpoint
+        raise InputError(f"{path}: not a regular file (a device, a pipe or a socket): weights are read from a file")
     _check_archive(p)
+    mapped = zipfile.is_zipfile(p)
+    # a zip checkpoint (every torch.save since 1.6) first as a memory map: its keys, the place of its tensors and
+    # their sizes are checked without reading their bytes; a legacy file is read whole (no larger than the file)
+    state = _load(p, path, mmap=mapped)
+    _check_state(state, path)
+    if mapped:
+        # then read for real: torch checks each tensor's record against its size only when it reads the record
+        # (a record cut short maps the bytes that follow it); checked again, as the file may have changed
+        state = _load(p, path, mmap=False)
+        _check_state(state, path)
+    return state
+
+
+def _load(p: Path, path, mmap: bool) -> dict:
+    import pickle
+
     try:
-        # a zip checkpoint (every torch.save since 1.6) as a memory map: its tensors' sizes are known without
-        # reading their bytes; a legacy file is read whole (its tensors are no larger than the file)
-        state = torch.load(p, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(p))
+        return torch.load(p, map_location="cpu", weights_only=True, mmap=mmap)
     except pickle.UnpicklingError:
         raise InputError(f"{path}: refused: the file holds Python objects other than tensors and plain data "
                          "(fgcloud never runs code from a weights file)") from None
     except Exception as exc:
         raise InputError(f"{path}: not a readable fgcloud weights file ({type(exc).__name__})") from None
+
+
+def _check_state(state, path) -> None:
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise InputError(f"{path}: not an fgcloud FG-Net weights file (format {found!r}, expected {FORMAT!r})")
@@ -88,8 +109,6 @@ def read_checkpoint(path: str | Path) -> dict:
     why = junk(state)
     if why:
         raise InputError(f"{path}: refused: {why}")
-    _read_tensors(state)
-    return state
 
 
 def _walk(obj):
@@ -156,8 +175,11 @@ def junk(state: dict) -> str | None:
         what = (f"{len(unknown)} unknown (e.g. {unknown[0]!r})" if unknown else f"{len(missing)} missing (e.g. "
                 f"{missing[0]!r})" if missing else f"{len(wrong)} not a tensor of the config's shape (e.g. {wrong[0]!r})")
         return f"weights do not fit their stored model config: {what}"
+    tensors = _tensors(state)
+    if len(tensors) > MAX_TENSORS:
+        return f"{len(tensors):,} tensors, more than the {MAX_TENSORS:,} an fgcloud checkpoint may hold"
     storages = {}  # tensors sharing a storage count once; a view counts its whole storage (torch.save writes it)
-    for t in _tensors(state):
+    for t in tensors:
         s = t.untyped_storage()
         storages[(s.data_ptr(), s.nbytes())] = s.nbytes()
     total = sum(storages.values())
@@ -168,14 +190,6 @@ def junk(state: dict) -> str | None:
         return (f"{total:,} bytes of tensors, more than the {budget:,} its model config allows (6 x its "
                 f"{model_bytes:,} bytes of weights, its forest's arrays and 1 MiB)")
     return None
-
-
-def _read_tensors(state: dict) -> None:
-    """Copy the checked tensors off the memory map, in place: a weights file rewritten in place later must not
-    change (or, truncated, crash) a model or forest built from it."""
-    for container, key, value in list(_walk(state)):
-        if isinstance(value, torch.Tensor) and not isinstance(container, tuple):
-            container[key] = value.clone()
 
 
 def _check_archive(path: Path) -> None:
@@ -199,6 +213,10 @@ def _check_archive(path: Path) -> None:
                          "a compressed entry can inflate without bound)")
     if sum(i.file_size for i in infos) > path.stat().st_size:
         raise InputError(f"{path}: refused: its entries claim more bytes than the file holds")
+    records = sum("/data/" in i.filename for i in infos)
+    if records > MAX_TENSORS:  # each a tensor storage torch.load would build: refused before it does
+        raise InputError(f"{path}: refused: {records:,} tensor records, more than the {MAX_TENSORS:,} an fgcloud "
+                         "checkpoint may hold")
 
 
 def load_model(path: str | Path, device: str = "cpu") -> tuple[FGNet, ClassMap, dict]:
