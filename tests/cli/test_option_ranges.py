@@ -190,3 +190,13 @@ def test_pipeline_values_of_the_right_type_still_run(tmp_path, tiny_weights):
                     f'[[stage]]\nname = "segment"\nweights = "{tiny_weights}"\nforest_weight = 0\n')
     res = invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las", "-q")
     assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize("stage, value", [("segment", '"64-300"'), ("ground", '","'), ("translate", '"7,,18"')])
+def test_pipeline_class_codes_name_the_file_and_the_stage(tmp_path, tiny_weights, stage, value):
+    """A bad ``keep_classes`` was read when the stage was built, after the file's checks: its line named neither
+    the file nor the stage (with a ground and a segment stage, which one?)."""
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[[stage]]\nname = "{stage}"\nkeep_classes = {value}\n')
+    res = invoke("run", "--pipeline", toml, SRC, "-o", tmp_path / "o.las")
+    one_line_error(res, str(toml), f"({stage})", "--keep-classes")

@@ -19,6 +19,7 @@ from typing import Annotated, Optional
 import typer
 import typer.core
 
+from fgcloud.classes import parse_codes
 from fgcloud.cli.aliases import old_spellings
 from fgcloud.cli.errors import cli_errors, one_line_errors
 from fgcloud.cli.options import BUNDLE_NAMES, Batch, batch_command
@@ -202,6 +203,9 @@ def pipeline_file(path: str, commands: dict) -> list[tuple[str, dict]]:
         try:  # the stage's own parser and ranges, with the file's name on the line
             params = stage_params(name, args, commands)
             check_ranges(name, params)
+            for key in ("keep_classes", "drop_classes"):  # read when the stage is built: checked here, named
+                if isinstance(params.get(key), str):
+                    parse_codes(params[key], "--" + key.replace("_", "-"))
         except OptionError as exc:
             raise OptionError(f"--pipeline {path}: stage {k + 1} ({name}): {exc}") from None
         out.append((name, params))
