@@ -23,6 +23,16 @@ def shared(rel: str) -> Path:
     return path
 
 
+def mutated_checkpoint(src: Path, path: Path, mutate) -> Path:
+    """``src``'s contents, changed in place by ``mutate(state)``, saved at ``path`` (a hostile checkpoint)."""
+    import torch
+
+    state = torch.load(src, weights_only=True)
+    mutate(state)
+    torch.save(state, path)
+    return path
+
+
 def shared_files(pattern: str) -> list[Path]:
     """Files under ../shared/data matching ``pattern`` (empty if the data is absent)."""
     return sorted(SHARED.glob(pattern)) if SHARED.exists() else []

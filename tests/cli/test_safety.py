@@ -20,7 +20,7 @@ import typer
 from typer.testing import CliRunner
 
 from fgcloud.cli.main import app
-from tests.conftest import FIXTURES, REPO, SAMPLE, shared
+from tests.conftest import FIXTURES, REPO, SAMPLE, mutated_checkpoint, shared
 
 runner = CliRunner()
 SHIPPED = REPO / "src" / "fgcloud" / "weights" / "fgnet-v0-ign.pt"
@@ -462,13 +462,7 @@ def test_stdin_that_is_not_a_point_cloud_is_refused_before_copying(tmp_path):
 
 
 def _checkpoint(tmp_path, name, mutate):
-    import torch
-
-    state = torch.load(SHIPPED, weights_only=True)
-    mutate(state)
-    path = tmp_path / name
-    torch.save(state, path)
-    return path
+    return mutated_checkpoint(SHIPPED, tmp_path / name, mutate)
 
 
 def test_weights_that_would_build_a_huge_model_or_misfit_are_one_line(tmp_path):

@@ -177,6 +177,18 @@ def test_out_of_domain_input_warns_once_and_reports_it(tmp_path):
     assert res.exit_code == 0 and "outside the model's training data" not in res.stderr
 
 
+def _classes_written(src, tmp_path, weights, runs: dict[str, list[str]]) -> dict[str, np.ndarray]:
+    """The classification ``segment`` writes for ``src`` with each run's extra options."""
+    out = {}
+    for name, extra in runs.items():
+        path = tmp_path / f"{name}.laz"
+        res = runner.invoke(app, ["segment", str(src), "-o", str(path), "-w", str(weights), "--device", "cpu",
+                                  "-q", *extra])
+        assert res.exit_code == 0, res.output
+        out[name] = np.asarray(laspy.read(path).classification)
+    return out
+
+
 def test_noise_keeps_its_class_by_default(tmp_path, tiny_weights):
     """The network has no noise class: the 7 / 18 that ``fgcloud filter`` (or a producer) wrote survive a
     ``segment`` unless the user says ``--keep-classes none``."""
@@ -188,13 +200,7 @@ def test_noise_keeps_its_class_by_default(tmp_path, tiny_weights):
     las.classification = cls
     src = tmp_path / "noisy.laz"
     las.write(src)
-    out = {}
-    for name, extra in (("default", []), ("none", ["--keep-classes", "none"])):
-        path = tmp_path / f"{name}.laz"
-        res = runner.invoke(app, ["segment", str(src), "-o", str(path), "-w", str(tiny_weights), "--device", "cpu",
-                                  "-q", *extra])
-        assert res.exit_code == 0, res.output
-        out[name] = np.asarray(laspy.read(path).classification)
+    out = _classes_written(src, tmp_path, tiny_weights, {"default": [], "none": ["--keep-classes", "none"]})
     assert np.array_equal(out["default"][noise], cls[noise])
     assert not np.isin(out["none"][noise], (7, 18)).any()  # the network's classes only
     assert np.array_equal(out["default"][~noise], out["none"][~noise])
@@ -207,13 +213,7 @@ def test_a_producers_own_codes_keep_their_class_by_default(tmp_path, tiny_weight
     cls = np.asarray(laspy.read(src).classification)
     own = cls >= 64
     assert own.sum() == 96
-    out = {}
-    for name, extra in (("default", []), ("noise", ["--keep-classes", "7,18"])):
-        path = tmp_path / f"{name}.laz"
-        res = runner.invoke(app, ["segment", str(src), "-o", str(path), "-w", str(tiny_weights), "--device", "cpu",
-                                  "-q", *extra])
-        assert res.exit_code == 0, res.output
-        out[name] = np.asarray(laspy.read(path).classification)
+    out = _classes_written(src, tmp_path, tiny_weights, {"default": [], "noise": ["--keep-classes", "7,18"]})
     assert np.array_equal(out["default"][own], cls[own])
     assert (out["noise"][own] < 64).all()
     assert np.array_equal(out["default"][~own], out["noise"][~own])

@@ -13,6 +13,7 @@ import torch
 from fgcloud.classes import DEFAULT_CLASS_MAP
 from fgcloud.errors import InputError
 from fgcloud.models.weights import load_model, read_checkpoint, save_checkpoint
+from tests.conftest import mutated_checkpoint
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "src" / "fgcloud" / "weights"
 SHIPPED = WEIGHTS / "fgnet-v0-ign.pt"
@@ -51,11 +52,7 @@ def test_a_training_checkpoint_with_its_resume_state_loads(tmp_path):
 
 
 def _hostile(tmp_path, name, mutate):
-    state = torch.load(SHIPPED, weights_only=True)
-    mutate(state)
-    path = tmp_path / name
-    torch.save(state, path)
-    return path
+    return mutated_checkpoint(SHIPPED, tmp_path / name, mutate)
 
 
 def _big_view(state):
