@@ -83,6 +83,11 @@ def pool() -> list[dict]:
     return rows
 
 
+def with_changes(recipe, items: list[str]):
+    """The recipe with ``--set KEY=VALUE`` changes, each read as its setting's type."""
+    return replace(recipe, **{k: type(getattr(recipe, k))(v) for k, v in (item.split("=", 1) for item in items)})
+
+
 def fold_config(recipe, files: list[dict], epochs: int, out_dir: Path, threads: int):
     """The recipe's training settings on this fold's training files, no validation files."""
     paths = tuple(r["path"] for r in files)
@@ -222,9 +227,8 @@ def main() -> None:
     rows = pool()
     recipe = load_config(RECIPE_CONFIG)
     if args.set:
-        changes = {k: type(getattr(recipe, k))(v) for k, v in (item.split("=", 1) for item in args.set)}
-        recipe = replace(recipe, **changes)
-        print(f"recipe changes: {changes}", flush=True)
+        recipe = with_changes(recipe, args.set)
+        print(f"recipe changes: {args.set}", flush=True)
     forest = ForestFeatures(recipe)
     results = json.loads(args.json.read_text()) if args.resume and args.json and args.json.exists() else {}
     t0 = time.perf_counter()

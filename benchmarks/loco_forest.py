@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from loco import FOLDS, RECIPE_CONFIG, pool, scored_path  # noqa: E402
+from loco import FOLDS, RECIPE_CONFIG, pool, scored_path, with_changes  # noqa: E402
 from transfer import file_scores  # noqa: E402
 
 from fgcloud.evaluation.metrics import confusion  # noqa: E402
@@ -50,14 +50,15 @@ class BothPredictor(Predictor):
         return np.concatenate([probs, prepared.forest_probs[: len(probs)]], axis=1)
 
 
-def cached_features(row: dict, class_map, model_cfg, ground: dict, ambiguous: float, cache: Path):
+def cached_features(row: dict, class_map, model_cfg, ground: dict, ambiguous: float, cache: Path,
+                    trees: float = 0.0):
     key = hashlib.sha256(json.dumps([row["rel"], row["source"], ground, ambiguous, model_cfg.k,
-                                     model_cfg.feature_set]).encode()).hexdigest()[:16]
+                                     model_cfg.feature_set] + ([trees] if trees else [])).encode()).hexdigest()[:16]
     f = cache / f"{Path(row['rel']).stem}-{key}.npz"
     if f.exists():
         d = np.load(f)
         return d["x"], d["y"]
-    x, y = file_features(row["path"], row["source"], class_map, model_cfg, ground, ambiguous)
+    x, y = file_features(row["path"], row["source"], class_map, model_cfg, ground, ambiguous, trees)
     np.savez(f, x=x, y=y)
     return x, y
 
@@ -114,6 +115,7 @@ def main() -> None:
     loco = json.loads(args.loco.read_text())
     rows = {r["rel"]: r for r in pool()}
     recipe = load_config(RECIPE_CONFIG)
+    recipe = with_changes(recipe, (loco.get("_run") or {}).get("recipe_changes") or [])  # the folds' --set
     results = json.loads(args.json.read_text()) if args.json and args.json.exists() else {}
     folds = [c for c in (args.folds or FOLDS) if c in loco and "network" in loco[c]]
     with tempfile.TemporaryDirectory(prefix="fgcloud-loco-forest-") as tmp:
@@ -121,8 +123,8 @@ def main() -> None:
             t0 = time.perf_counter()
             model, class_map, state = load_model(loco[c]["network"]["weights"])
             ground = (state.get("inputs") or {}).get("ground") or recipe.ground
-            samples = [cached_features(rows[rel], class_map, model.cfg, ground, recipe.ambiguous_ground_hag, args.cache)
-                       for rel in loco[c]["train_files"]]
+            samples = [cached_features(rows[rel], class_map, model.cfg, ground, recipe.ambiguous_ground_hag, args.cache,
+                                       recipe.unlabelled_vegetation_hag) for rel in loco[c]["train_files"]]
             dropout = {"single_return": recipe.single_return, "intensity_drop": recipe.intensity_drop} \
                 if args.channel_dropout else None
             forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout)

@@ -157,10 +157,34 @@ def test_ambiguous_ground_is_ignored_only_where_low_vegetation_is_not_labelled()
                          ambiguous_ground_hag=0.15).ignored_ground > 0
 
 
+def test_ahn_trees_are_read_from_its_unclassified_points_only_when_asked():
+    """AHN puts trees in class 1 with everything else: with unlabelled_vegetation_hag, the class-1 points of
+    Delft at least 2 m above the DTM in pulses of several returns train as vegetation; single returns, low
+    points and every other label stay as they were; an ASPRS source (which labels its trees) is unchanged."""
+    ahn = str(shared("als/nl/geo1101/Delft_manually_classified.las"))
+    plain = load_labelled(ahn, DEFAULT_CLASS_MAP, source="ahn", feature_set="v3")
+    trees = load_labelled(ahn, DEFAULT_CLASS_MAP, source="ahn", feature_set="v3", unlabelled_vegetation_hag=2.0)
+    import laspy
+
+    las = laspy.read(ahn)
+    code, nr = np.asarray(las.classification), np.asarray(las.number_of_returns)
+    want = (code == 1) & (plain.hag >= 2.0) & (nr > 1)
+    vegetation = DEFAULT_CLASS_MAP.names.index("vegetation")
+    assert plain.read_vegetation == 0 and not (plain.labels == vegetation).any()
+    assert trees.read_vegetation == want.sum() > 20_000  # 25,612 class-1 points of Delft are 2 m up, 99% multi-return
+    assert (trees.labels[want] == vegetation).all() and (trees.labels[~want] == plain.labels[~want]).all()
+    assert ((code == 1) & ~want & (trees.labels != -1)).sum() == 0  # single returns and low points: still ignored
+    house = str(shared("als/au/house.laz"))
+    a = load_labelled(house, DEFAULT_CLASS_MAP, feature_set="v3")
+    b = load_labelled(house, DEFAULT_CLASS_MAP, feature_set="v3", unlabelled_vegetation_hag=2.0)
+    assert b.read_vegetation == 0 and (a.labels == b.labels).all()
+
+
+@pytest.mark.parametrize("key", ["ambiguous_ground_hag", "unlabelled_vegetation_hag"])
 @pytest.mark.parametrize("value", ["-1", "true", '"0.2"', "1e9"])
-def test_ambiguous_ground_hag_is_checked(tmp_path, value):
-    cfg = write_config(tmp_path, extra=f"ambiguous_ground_hag = {value}\n")
-    with pytest.raises(OptionError, match="ambiguous_ground_hag"):
+def test_label_heights_are_checked(tmp_path, key, value):
+    cfg = write_config(tmp_path, extra=f"{key} = {value}\n")
+    with pytest.raises(OptionError, match=key):
         load_config(cfg)
 
 

@@ -62,6 +62,9 @@ class TrainConfig:
     #: more than this many metres above the DTM are ignored, not taught as ground. A ground filter's
     #: "ground" holds the low vegetation such a file cannot label (0: off)
     ambiguous_ground_hag: float = 0.0
+    #: sources whose unclassified code holds their vegetation (AHN): unclassified points at least this many
+    #: metres above the DTM, in pulses of several returns, are taught as vegetation (0: off; ``load_labelled``)
+    unlabelled_vegetation_hag: float = 0.0
     progress_s: float = 30.0  # a progress line at least this often, terminal or not
     val_every: int = 1  # validate every this many epochs (and after the last)
     seed: int = 0
@@ -150,10 +153,10 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
         GroundConfig(**cfg.ground)
     except TypeError as exc:
         raise OptionError(f"{path}: [train] ground: {exc}") from None
-    if (isinstance(cfg.ambiguous_ground_hag, bool) or not isinstance(cfg.ambiguous_ground_hag, (int, float))
-            or not 0 <= cfg.ambiguous_ground_hag <= 100):
-        raise OptionError(f"{path}: ambiguous_ground_hag is a height in metres in [0, 100] (0: off; got "
-                          f"{cfg.ambiguous_ground_hag!r})")
+    for key in ("ambiguous_ground_hag", "unlabelled_vegetation_hag"):
+        value = getattr(cfg, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 100:
+            raise OptionError(f"{path}: {key} is a height in metres in [0, 100] (0: off; got {value!r})")
     if not 0 < cfg.label_fraction <= 1:
         raise OptionError(f"--label-fraction must be in (0, 1] (got {cfg.label_fraction})")
     if not (0 <= cfg.decimate <= 1 and 0 < cfg.decimate_min <= 1):

@@ -27,6 +27,7 @@ class LabelledCloud:
     source: str = "asprs"
     stats: dict = field(default_factory=dict)  # what the file looks like to the model (``domain_stats``)
     ignored_ground: int = 0  # ground labels ignored by ``ambiguous_ground_hag``
+    read_vegetation: int = 0  # unclassified points read as vegetation by ``unlabelled_vegetation_hag``
 
 
 
@@ -43,50 +44,68 @@ def domain_stats(block: np.ndarray, density: float, intensity_scale: float) -> d
 #: ASPRS low vegetation (IGN too): a file holding it tells low plants from ground
 LOW_VEGETATION = 3
 
+#: sources whose unclassified code (1) holds the vegetation they do not label (AHN: trees are in 1 with
+#: street furniture and the rest), read as vegetation by ``unlabelled_vegetation_hag``
+VEGETATION_IN_UNCLASSIFIED = frozenset({"ahn"})
+UNCLASSIFIED = 1
+
 
 
 def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, seed: int = 0, *,
                   source: str = "asprs", feature_set: str = "v2", ground: dict | None = None,
-                  ambiguous_ground_hag: float = 0.0) -> LabelledCloud:
+                  ambiguous_ground_hag: float = 0.0, unlabelled_vegetation_hag: float = 0.0) -> LabelledCloud:
     """A labelled file as training reads it. With ``ambiguous_ground_hag`` > 0, a file without low
     vegetation labels (``LOW_VEGETATION``, or a source whose codes have none: ahn, ground) keeps
-    its ground labels only up to that height above its DTM; the ones above are ignored."""
+    its ground labels only up to that height above its DTM; the ones above are ignored. With
+    ``unlabelled_vegetation_hag`` > 0, a source of ``VEGETATION_IN_UNCLASSIFIED`` has its unclassified
+    points that stand at least that high above its DTM, in pulses of several returns, read as vegetation
+    (a tree's returns; a lamp post's or a wall's are single)."""
     from fgcloud.ground.dtm import GroundConfig, dtm_of_points, occupied_density
     from fgcloud.models.inputs import DTM_FEATURE_SETS
 
     cloud = open_cloud(path)
     factors = metric_factors(cloud)
-    parts, labels = [], []
+    parts, labels, unclassified = [], [], []
     low_vegetation = False
     origin = np.floor(np.asarray(cloud.header.mins) * np.array([factors[0], factors[0], factors[1]]))
     start = 0
     cmap = class_map.for_source(source)
     for rec in cloud.chunks():
         parts.append(to_block(rec, factors, origin, start))
-        labels.append(cmap.to_model(np.asarray(rec.classification)))
-        low_vegetation |= bool((np.asarray(rec.classification) == LOW_VEGETATION).any())
+        codes = np.asarray(rec.classification)
+        labels.append(cmap.to_model(codes))
+        unclassified.append(codes == UNCLASSIFIED)
+        low_vegetation |= bool((codes == LOW_VEGETATION).any())
         start += len(rec)
     block = np.concatenate(parts) if parts else np.empty(0, BLOCK_DTYPE)
     lab = np.concatenate(labels) if labels else np.empty(0, np.int64)
-    if label_fraction < 1.0:  # weak supervision: only a random fraction of the labels is seen
-        rng = np.random.default_rng(seed)
-        hidden = rng.random(len(lab)) >= label_fraction
-        lab = np.where(hidden, -1, lab)
     density = occupied_density(block["x"], block["y"]) if len(block) else 0.0
-    hag, ignored = None, 0
+    hag, ignored, vegetation = None, 0, 0
     ambiguous = (ambiguous_ground_hag > 0 and "ground" in class_map.names
                  and (source in ("ahn", "ground") or not low_vegetation))
-    if (feature_set in DTM_FEATURE_SETS or ambiguous) and len(block):
+    trees = (unlabelled_vegetation_hag > 0 and "vegetation" in class_map.names
+             and source in VEGETATION_IN_UNCLASSIFIED)
+    if (feature_set in DTM_FEATURE_SETS or ambiguous or trees) and len(block):
         dtm = dtm_of_points(block["x"], block["y"], block["z"], GroundConfig(**(ground or {})), density=density)
         hag = dtm.height(block["x"], block["y"], block["z"])
         if ambiguous:
             above = (lab == class_map.names.index("ground")) & (hag > ambiguous_ground_hag)
             ignored = int(above.sum())
             lab = np.where(above, -1, lab)
+        if trees:
+            tree = (np.concatenate(unclassified) & (lab < 0) & (hag >= unlabelled_vegetation_hag)
+                    & (block["number_of_returns"] > 1))
+            vegetation = int(tree.sum())
+            lab = np.where(tree, class_map.names.index("vegetation"), lab)
         if feature_set not in DTM_FEATURE_SETS:
             hag = None
+    if label_fraction < 1.0:  # weak supervision: only a random fraction of the labels is seen
+        rng = np.random.default_rng(seed)
+        hidden = rng.random(len(lab)) >= label_fraction
+        lab = np.where(hidden, -1, lab)
     scale = intensity_scale(block["intensity"])
-    return LabelledCloud(cloud.name, block, lab, scale, hag, source, domain_stats(block, density, scale), ignored)
+    return LabelledCloud(cloud.name, block, lab, scale, hag, source, domain_stats(block, density, scale), ignored,
+                         vegetation)
 
 
 

@@ -25,14 +25,15 @@ WEIGHT = 0.5
 
 
 def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground: dict | None,
-                  ambiguous_ground_hag: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                  ambiguous_ground_hag: float = 0.0,
+                  unlabelled_vegetation_hag: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(features (n, F) float32, labels (n,)) of a labelled file: the inputs ``prepare`` gives the network
     for the whole file as one tile."""
     from fgcloud.models.inputs import intensity_scale, prepare
     from fgcloud.training.data import load_labelled
 
     c = load_labelled(path, class_map, source=source, feature_set=model_cfg.feature_set, ground=ground,
-                      ambiguous_ground_hag=ambiguous_ground_hag)
+                      ambiguous_ground_hag=ambiguous_ground_hag, unlabelled_vegetation_hag=unlabelled_vegetation_hag)
     if len(c.block) == 0:
         return np.zeros((0, model_cfg.in_features), np.float32), np.zeros(0, np.int64)
     scale = intensity_scale(histogram=np.bincount(c.block["intensity"].astype(np.int64), minlength=65536))
@@ -124,7 +125,8 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
     t0 = time.perf_counter()
     samples = []
     for path in cfg.train:
-        samples.append(file_features(path, cfg.source(path), class_map, model.cfg, ground, cfg.ambiguous_ground_hag))
+        samples.append(file_features(path, cfg.source(path), class_map, model.cfg, ground, cfg.ambiguous_ground_hag,
+                                     cfg.unlabelled_vegetation_hag))
         if log:
             log(f"forest features: {Path(path).name} ({len(samples[-1][1]):,} points)")
     dropout = {"single_return": cfg.single_return, "intensity_drop": cfg.intensity_drop} if channel_dropout else None

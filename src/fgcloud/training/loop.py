@@ -162,13 +162,18 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
     t_load = time.perf_counter()
     clouds = [load_labelled(p, class_map, cfg.label_fraction, cfg.seed, source=cfg.source(p),
                             feature_set=model.cfg.feature_set, ground=cfg.ground,
-                            ambiguous_ground_hag=cfg.ambiguous_ground_hag) for p in cfg.train]
+                            ambiguous_ground_hag=cfg.ambiguous_ground_hag,
+                            unlabelled_vegetation_hag=cfg.unlabelled_vegetation_hag) for p in cfg.train]
     log(f"loaded {len(clouds)} training files ({sum(len(c.block) for c in clouds):,} points) in "
         f"{time.perf_counter() - t_load:.0f} s")
     if cfg.ambiguous_ground_hag > 0:
         files = [c for c in clouds if c.ignored_ground]
         log(f"ambiguous_ground_hag {cfg.ambiguous_ground_hag:g} m: {sum(c.ignored_ground for c in files):,} ground "
             f"labels ignored in {len(files)} files without low vegetation labels")
+    if cfg.unlabelled_vegetation_hag > 0:
+        files = [c for c in clouds if c.read_vegetation]
+        log(f"unlabelled_vegetation_hag {cfg.unlabelled_vegetation_hag:g} m: {sum(c.read_vegetation for c in files):,} "
+            f"unclassified points read as vegetation in {len(files)} files")
     sampler = CropSampler(clouds, cfg, len(class_map.names), [cfg.weights.get(p, 1.0) for p in cfg.train])
     # the classes each source labels at all (the scene loss must not learn "absent" from silence)
     source_known = {c.source: np.isin(np.arange(len(class_map.names)),
