@@ -167,7 +167,7 @@ def run_fold(c: str, rows: list[dict], recipe, forest: ForestFeatures, args, fol
         f, labels = forest.get(str(path), source, False)
         return confusion(labels, rf.predict(f), len(forest.cmap.names))
 
-    result = {"train_files": [r["rel"] for r in train_files],
+    result = {"train_files": [r["rel"] for r in train_files], "recipe_changes": args.set,
               "forest": {"files": score_rows(rf_cm, held, forest.cmap.names, folder, "forest"),
                          "fit_seconds": round(t_forest, 1)}}
     out_dir = Path(args.runs) / c

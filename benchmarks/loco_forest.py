@@ -114,13 +114,14 @@ def main() -> None:
     args.cache.mkdir(parents=True, exist_ok=True)
     loco = json.loads(args.loco.read_text())
     rows = {r["rel"]: r for r in pool()}
-    recipe = load_config(RECIPE_CONFIG)
-    recipe = with_changes(recipe, (loco.get("_run") or {}).get("recipe_changes") or [])  # the folds' --set
+    base = load_config(RECIPE_CONFIG)
+    run_changes = (loco.get("_run") or {}).get("recipe_changes") or []  # the folds' --set: labels, dropout
     results = json.loads(args.json.read_text()) if args.json and args.json.exists() else {}
     folds = [c for c in (args.folds or FOLDS) if c in loco and "network" in loco[c]]
     with tempfile.TemporaryDirectory(prefix="fgcloud-loco-forest-") as tmp:
         for c in folds:
             t0 = time.perf_counter()
+            recipe = with_changes(base, loco[c].get("recipe_changes", run_changes))
             model, class_map, state = load_model(loco[c]["network"]["weights"])
             ground = (state.get("inputs") or {}).get("ground") or recipe.ground
             samples = [cached_features(rows[rel], class_map, model.cfg, ground, recipe.ambiguous_ground_hag, args.cache,
