@@ -121,3 +121,37 @@ def test_zero_point_file(tmp_path):
     laspy.LasData(las.header, las.points[:0]).write(empty)
     tiled = build([empty], tmp_path, 1000, 1.0)
     assert tiled.n_points == 0 and tiled.tiles == []
+
+
+def test_y_is_in_horizontal_units_when_z_has_its_own(tmp_path):
+    """A compound CRS whose height is in another unit than its plane (Lambert-93 metres + NAVD88 height in US
+    feet): tiles and chunk blocks give x and y in the plane's factor and z in the height's. Y took the height's
+    factor (y * 0.3048 - origin: -4.27e6 m on this crop), so the network, the radii and the DTM saw a squashed
+    Y and no tile held its own points."""
+    import laspy
+    import pyproj
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+    from laspy.vlrs.vlrlist import VLRList
+
+    from fgcloud.tiling.block import to_block
+
+    las = laspy.read(shared("io/crop_duplicate.laz"))
+    crs = pyproj.crs.CompoundCRS(name="RGF93 / Lambert-93 + NAVD88 height (ftUS)",
+                                 components=[pyproj.CRS.from_epsg(2154), pyproj.CRS.from_epsg(6360)])
+    las.header.vlrs = VLRList([v for v in las.header.vlrs if v.record_id not in (2112, 34735, 34736, 34737)]
+                              + [WktCoordinateSystemVlr(crs.to_wkt("WKT1_GDAL"))])
+    path = tmp_path / "mixed_units.laz"
+    las.write(path)
+    cloud = open_cloud(path)
+    assert cloud.crs.metres_per_unit == 1.0 and cloud.crs.z_metres_per_unit == pytest.approx(0.3048006096)
+    tiled = build([cloud.path], tmp_path, 200, 1.0)
+    want = np.c_[las.x, las.y, np.asarray(las.z) * cloud.crs.z_metres_per_unit] - tiled.origin  # (n, 3) metres
+    assert len(tiled.tiles) > 1
+    for tile in tiled.tiles:
+        core, halo = tile.load()
+        for part in (core, halo):
+            got = np.c_[part["x"], part["y"], part["z"]]
+            np.testing.assert_allclose(got, want[part["index"]], atol=1e-6)
+    block = to_block(las.points, tiled.factors[0], tiled.origin, 0)
+    np.testing.assert_allclose(np.c_[block["x"], block["y"], block["z"]], want, atol=1e-6)
+    check_tiles(tiled, 1.0)

@@ -64,7 +64,8 @@ def to_block(points: laspy.ScaleAwarePointRecord, factors: tuple[float, float], 
     out = np.empty(len(points), dtype=BLOCK_DTYPE)
     scales, offsets = points.scales, points.offsets
     for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
-        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[min(d, 1)], origin[d])
+        # x and y in the plane's unit, z in the height's (factors[d // 2]: 0, 0, 1)
+        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[d // 2], origin[d])
     _attributes(points, out, first_index)
     return out
 

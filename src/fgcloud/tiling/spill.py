@@ -68,7 +68,7 @@ class SpillCodec:
             a, b = edges[k], edges[k + 1]
             if b > a:
                 for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
-                    _metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d], self.factors[k][min(d, 1)],
+                    _metres(raw[axis][a:b], self.scales[k][d], self.offsets[k][d], self.factors[k][d // 2],
                             self.origin[d], out=out[name][a:b])
         return out
 
