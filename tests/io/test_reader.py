@@ -92,6 +92,26 @@ def test_truncated_laz_is_rejected(tmp_path):
             pass
 
 
+@pytest.mark.parametrize("rel, at", [("io/sample_nc.las", 107), ("io/test1_4.las", 247)])
+def test_records_past_the_header_count_are_said(tmp_path, rel, at):
+    """A header that declares fewer points than the file holds (a writer that did not patch its count): the
+    declared points are read, as laspy and PDAL read them, but the records left unread are said, on one line
+    (translate dropped 10 of 14,408 points silently, exit 0). LAS 1.4's count is the 64-bit one."""
+    import struct
+
+    data = bytearray(shared(rel).read_bytes())
+    fmt = "<Q" if at == 247 else "<I"
+    (count,) = struct.unpack_from(fmt, data, at)
+    struct.pack_into(fmt, data, at, count - 10)
+    short = tmp_path / f"short{shared(rel).suffix}"
+    short.write_bytes(bytes(data))
+    assert open_cloud(shared(rel)).warnings == []
+    res = CliRunner().invoke(app, ["translate", str(short), "-o", str(tmp_path / "out.las"), "-q"])
+    assert res.exit_code == 0, res.output
+    line = next(w for w in res.stderr.splitlines() if "warning" in w)
+    assert f"10 point records past the {count - 10:,} the header declares" in line, line
+    assert laspy.read(tmp_path / "out.las").header.point_count == count - 10
+
 def test_bad_vlr_count_still_reads_its_points():
     cloud = open_cloud(FIXTURES / "bad_vlr_count.las")
     assert sum(len(c) for c in cloud.chunks(4)) == 10

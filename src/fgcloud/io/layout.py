@@ -541,6 +541,12 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
         elif wstart:
             warnings.append(f"{name}: its waveform data packet record (byte {wstart}) is not after the points; "
                             "it is not copied")
+    if not compressed:  # whole records between the declared points and what follows them (EVLRs, waveforms)
+        ends = [file_size, start_evlr if minor >= 4 and n_evlrs else file_size, waveform[1] if waveform else file_size]
+        unread = (min(ends) - offset - count * record_length) // record_length
+        if unread > 0:
+            # (a writer that did not update the count): read as laspy and PDAL read them, but said
+            warnings.append(f"{name}: {unread:,} point records past the {count:,} the header declares are not read")
     return Layout(header=block[:header_size], vlrs=tuple(vlrs), vlr_tail=block[end:offset], evlrs=tuple(evlrs),
                   point_count=int(count), extra=tuple(extra), extra_problem=problem, extra_vlr=used,
                   waveform=waveform, warnings=tuple(warnings))
