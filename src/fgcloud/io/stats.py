@@ -116,7 +116,11 @@ def file_stats(cloud: PointCloud, *, duplicates: bool = True, chunk_points: int 
     h = cloud.header
     crs = cloud.crs
     dims = list(h.point_format.dimension_names)
-    extra = list(h.point_format.extra_dimension_names)
+    # every Extra Bytes VLR's dimensions: laspy reads the first VLR's only (IGN writes two), and names the bytes
+    # it leaves 'ExtraBytes', as it names bytes no VLR describes
+    extra = cloud.layout.extra_names()
+    if cloud.layout.extra_bytes > cloud.layout.described_extra_bytes:
+        extra.append("ExtraBytes")
     has_rgb = "red" in dims
     classes = np.zeros(256, dtype=np.int64)
     returns = np.zeros(16, dtype=np.int64)
