@@ -158,9 +158,11 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None,
             x, y, z = np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)
             values = None
             if by == "class":
-                if class_dim not in dims:
+                # a dimension of a later Extra Bytes VLR (segment's pred_class beside IGN's two): from the bytes
+                found = rec[class_dim] if class_dim in dims else cloud.layout.extra_values(rec, class_dim)
+                if found is None:
                     raise InputError(f"{cloud.name}: has no {class_dim} dimension to draw")
-                values = np.asarray(rec[class_dim]).astype(np.int32)
+                values = np.asarray(found).astype(np.int32)
             elif by == "intensity":
                 values = np.asarray(rec.intensity).astype(np.float64)
             raster.add(x, y, z, values)

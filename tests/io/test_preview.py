@@ -17,6 +17,7 @@ from fgcloud.errors import InputError, OptionError
 from fgcloud.io import open_cloud
 from fgcloud.preview import CLASS_COLOURS, Raster, render
 from tests.conftest import REPO, SAMPLE, shared
+from tests.lasraw import read_raw
 
 TILES = "als/ign/tiles_770500_6277500"
 
@@ -158,3 +159,23 @@ def test_segment_extra_dim_preview_draws_the_predictions(tmp_path, tiny_weights)
         cloud.close()
     r = fgcloud("segment", SAMPLE, "-o", tmp_path / "x.laz", "--weights", tiny_weights, "--preview", "-", tmp=tmp_path)
     assert r.returncode == 2 and b"give a .png file name" in r.stderr and b"stdout" not in r.stderr
+
+
+def test_extra_dim_preview_of_a_file_with_two_extra_bytes_vlrs(tmp_path, tiny_weights):
+    """IGN's file has two Extra Bytes VLRs; segment adds pred_class to the second, which laspy does not read:
+    the preview failed ('has no pred_class dimension to draw', exit 2) after the labels were committed."""
+    src = shared("als/ign/las_with_several_extra_byte_bloc.laz")
+    out, png = tmp_path / "labels.laz", tmp_path / "labels.png"
+    r = fgcloud("segment", src, "-o", out, "--weights", tiny_weights, "--write", "extra-dim", "--preview", png,
+                "--bounds", "484850,6632850,484900,6632900", "-q", tmp=tmp_path)
+    assert r.returncode == 0, r.stderr
+    cloud = open_cloud(out)
+    try:
+        drawn = Image.open(png).tobytes()
+        assert drawn == Image.open(io.BytesIO(render([cloud], class_dim="pred_class"))).tobytes()
+        assert drawn != Image.open(io.BytesIO(render([cloud]))).tobytes()
+        records = next(iter(cloud.chunks()))
+        for name in ("pred_class", "confidence"):  # the bytes as an independent reader finds them
+            np.testing.assert_array_equal(cloud.layout.extra_values(records, name), read_raw(out).extra(name))
+    finally:
+        cloud.close()

@@ -240,6 +240,23 @@ class Layout:
     def extra_names(self) -> list[str]:
         return [d.name for d in self.extra]
 
+    def extra_values(self, records, name: str) -> np.ndarray | None:
+        """Extra dimension ``name`` of ``records`` (laspy records of this layout), from their bytes: laspy names
+        only the first Extra Bytes VLR's dimensions (IGN writes two; fgcloud adds its own to the last). Scaled
+        where the struct says so, as laspy gives them. (n,), or (n, k) for an array type; None when no struct
+        of a known type has that name."""
+        dim = next((d for d in self.extra if d.name == name and d.dtype is not None), None)
+        if dim is None:
+            return None
+        raw = np.ascontiguousarray(records.array).view(np.uint8).reshape(len(records), -1)
+        k = max(1, dim.dtype.shape[0] if dim.dtype.shape else 1)
+        values = raw[:, dim.offset : dim.offset + dim.size].copy().view(dim.dtype.base).reshape(len(records), k)
+        if dim.options & 0x18:  # bits 3 and 4: scale and offset (3 doubles each, one per element)
+            scale = np.frombuffer(dim.struct_bytes, "<f8", 3, 112)[:k] if dim.options & 0x08 else 1.0
+            offset = np.frombuffer(dim.struct_bytes, "<f8", 3, 136)[:k] if dim.options & 0x10 else 0.0
+            values = values * scale + offset
+        return values[:, 0] if k == 1 else values
+
 
 def _check_number(name: str, what: str, values) -> None:
     for v in values:
