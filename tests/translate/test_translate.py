@@ -156,6 +156,23 @@ def test_extra_dimensions_survive_a_reprojection(tmp_path):
     assert eb == [v for v in a.vlrs if v[2:11] == b"LASF_Spec" and v[18:20] == b"\x04\x00"]
 
 
+
+def test_range_over_a_dimension_of_the_second_extra_bytes_vlr(tmp_path):
+    """IGN's 'confidence' is described by the file's second Extra Bytes VLR, which laspy does not read: --range
+    refused it ('the file does not have' it) and offered laspy's 'ExtraBytes' instead."""
+    src = shared("als/ign/las_with_several_extra_byte_bloc.laz")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "c.laz", "--range", "confidence[5:]")
+    assert res.exit_code == 0, res.output
+    raw = read_raw(src)
+    keep = np.asarray(raw.extra("confidence")) >= 5
+    assert 0 < keep.sum() < len(keep)
+    assert read_raw(tmp_path / "c.laz").records.tobytes() == raw.records[keep].tobytes()
+    res = invoke("translate", "-q", src, "-o", tmp_path / "d.laz", "--range", "Confidence[5:]")  # any case
+    assert res.exit_code == 0, res.output
+    res = invoke("translate", "-q", src, "-o", tmp_path / "e.laz", "--range", "trust[1:]")
+    assert res.exit_code == 2 and "Deviation, confidence" in one_line(res)
+
+
 def test_a_catalog_and_a_merge(tmp_path):
     files = [shared(f"{TILES}/test_data_77055_627755_LA93_IGN69.laz"),
              shared(f"{TILES}/test_data_77060_627755_LA93_IGN69.laz")]

@@ -99,11 +99,15 @@ def _snake(name: str) -> str:
     return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", name.strip()).lower().replace(" ", "_")
 
 
-def resolve_dimension(name: str, point_format: laspy.PointFormat, source: str) -> str:
-    """The laspy name of a ``--range`` dimension in ``point_format``; an error lists the valid ones."""
+def resolve_dimension(name: str, point_format: laspy.PointFormat, source: str, layout=None) -> str:
+    """The laspy name of a ``--range`` dimension in ``point_format``, or of one only ``layout`` (io.layout.Layout)
+    describes (a later Extra Bytes VLR's: laspy reads the first's); an error lists the valid ones."""
     if name.strip().lower() in ("x", "y", "z"):
         return name.strip().lower()  # laspy's scaled coordinates (X/Y/Z are the stored integers)
     names = list(point_format.dimension_names)
+    if layout is not None:
+        names = [n for n in names if n != "ExtraBytes" or layout.extra_bytes > layout.described_extra_bytes]
+        names += [d.name for d in layout.extra if d.dtype is not None and d.name not in names]
     lower = {n.lower(): n for n in names}
     for candidate in (name, name.lower(), _snake(name)):
         if candidate in names:
@@ -142,13 +146,13 @@ class Selection:
     def empty(self) -> bool:
         return not (self.keep_classes or self.drop_classes or self.returns is not None or self.ranges)
 
-    def check(self, point_format: laspy.PointFormat, source: str) -> None:
+    def check(self, point_format: laspy.PointFormat, source: str, layout=None) -> None:
         """Refuse, before any work, a range over a dimension the file does not have."""
         for r in self.ranges:
-            resolve_dimension(r.dimension, point_format, source)
+            resolve_dimension(r.dimension, point_format, source, layout)
 
-    def mask(self, records: laspy.ScaleAwarePointRecord, source: str = "") -> np.ndarray:
-        """Which of ``records`` are kept. (n,) bool."""
+    def mask(self, records: laspy.ScaleAwarePointRecord, source: str = "", layout=None) -> np.ndarray:
+        """Which of ``records`` (of ``layout``, the file's io.layout.Layout) are kept. (n,) bool."""
         n = len(records)
         keep = np.ones(n, dtype=bool)
         if self.keep_classes or self.drop_classes:
@@ -170,8 +174,9 @@ class Selection:
                 keep &= rn == self.returns
         by_dim: dict[str, np.ndarray] = {}
         for r in self.ranges:
-            name = resolve_dimension(r.dimension, records.point_format, source)
-            values = np.asarray(records[name], dtype=np.float64)
+            name = resolve_dimension(r.dimension, records.point_format, source, layout)
+            known = name in ("x", "y", "z") or name in records.point_format.dimension_names
+            values = np.asarray(records[name] if known else layout.extra_values(records, name), dtype=np.float64)
             if values.ndim > 1:
                 raise OptionError(f"{source}: --range over {name!r}: an array dimension has no single value")
             hit = r.mask(values)

@@ -78,9 +78,10 @@ class TranslateStage(Stage):
 
     def setup(self, ctx) -> None:
         self._names = [c.name for c in ctx.tiled.clouds]
+        self._layouts = [c.layout for c in ctx.tiled.clouds]
         self._offsets = np.asarray(ctx.tiled.offsets)
         for c in ctx.tiled.clouds:
-            self.cfg.selection.check(c.header.point_format, c.name)
+            self.cfg.selection.check(c.header.point_format, c.name, c.layout)
 
     def header(self, cloud: PointCloud, dims) -> OutputHeader:
         out = output_header(cloud, dims, self.name_hint())
@@ -97,15 +98,17 @@ class TranslateStage(Stage):
                         "scales": plan.scales.tolist(), "offsets": plan.offsets.tolist()}
         return made
 
-    def _source(self, start: int) -> str:
+    def _source(self, start: int) -> tuple[str, object]:
+        """The name and layout of the input whose records start at ``start``."""
         if not self._names:
-            return ""
-        return self._names[int(np.searchsorted(self._offsets, start, side="right") - 1)]
+            return "", None
+        k = int(np.searchsorted(self._offsets, start, side="right") - 1)
+        return self._names[k], self._layouts[k]
 
     def apply(self, start: int, records, header: OutputHeader):
         self.rep.points_in += len(records)
         if not self.cfg.selection.empty:
-            records = records[self.cfg.selection.mask(records, self._source(start))]
+            records = records[self.cfg.selection.mask(records, *self._source(start))]
         found = self._plans.get(id(header))
         out = found[1].apply(records, header) if found else convert_records(records, header)
         self.rep.points_out += len(out)
@@ -133,7 +136,7 @@ def run_translate(clouds: list[PointCloud], output: str, cfg: TranslateConfig, *
     """Translate ``clouds`` (one cloud, or several merged) into ``output``."""
     stage = TranslateStage(cfg)
     for cloud in clouds:  # a missing CRS, a geographic target, a range over no dimension: before any work
-        cfg.selection.check(cloud.header.point_format, cloud.name)
+        cfg.selection.check(cloud.header.point_format, cloud.name, cloud.layout)
         stage.header(cloud, [])
     run_stage(stage, clouds, output, PipelineOptions(force=force, tmp_dir=tmp_dir, report=report_path, merge=merge),
               progress)
