@@ -75,6 +75,28 @@ def test_a_geographic_target_needs_to_be_asked_for(tmp_path):
     np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))  # heights stay metres
 
 
+
+def test_a_file_in_degrees_is_translated(tmp_path):
+    """translate measures nothing in metres: a file in degrees converts and reprojects. It was refused ('radii
+    and tiles need a projected CRS ... reproject the file first'), so the --allow-geographic output of the test
+    above could not be translated back, nor io/epsg_4326.las reprojected or even written as LAZ."""
+    src = shared("io/epsg_4326.las")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "same.laz")
+    assert res.exit_code == 0, res.output
+    assert read_raw(tmp_path / "same.laz").records.tobytes() == read_raw(src).records.tobytes()
+    res = invoke("translate", "-q", src, "-o", tmp_path / "utm.laz", "--crs", "EPSG:32615", "--range", "Z[:60]")
+    assert res.exit_code == 0, res.output
+    a, utm = laspy.read(src), laspy.read(tmp_path / "utm.laz")
+    keep = np.asarray(a.z) <= 60
+    assert 0 < keep.sum() < len(keep) and len(utm.points) == keep.sum()
+    x, y = pyproj.Transformer.from_crs(4326, 32615, always_xy=True).transform(np.asarray(a.x)[keep],
+                                                                             np.asarray(a.y)[keep])
+    assert np.abs(np.asarray(utm.x) - x).max() <= utm.header.scales[0]
+    assert np.abs(np.asarray(utm.y) - y).max() <= utm.header.scales[1]
+    res = invoke("segment", "-q", src, "-o", tmp_path / "seg.laz")  # a stage that measures still refuses
+    assert res.exit_code == 2 and "degrees" in one_line(res)
+
+
 def test_feet_become_metres_in_z_too(tmp_path):
     src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
     res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")

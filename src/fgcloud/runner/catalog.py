@@ -386,7 +386,9 @@ def _run_catalog(clouds, folder, out_dir, stage_args, options, *, key, resume, p
     from fgcloud.io.writer import check_target
 
     targets = check_names(clouds, folder)
-    entries = index(clouds)
+    from fgcloud.runner.stages import make_stage
+
+    entries = index(clouds, metric=any(make_stage(name, params).metric for name, params in stage_args))
     # the folder's records of other files are kept whatever this run does (a one-file run into a catalog's
     # folder replaced them all, and the next --resume redid every file); only --resume trusts them
     manifest = Manifest.load(out_dir, key)

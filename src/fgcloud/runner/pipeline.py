@@ -66,6 +66,8 @@ class Stage:
 
     name = "stage"
     removes_points = False
+    #: its work measures in metres (radii, cells, densities, tiles): inputs in degrees are refused
+    metric = True
     reads: frozenset[str] = frozenset()
     writes: frozenset[str] = frozenset()
     #: the stage's figures as its own command reports them (``run_stage``)
@@ -267,7 +269,7 @@ def _run_segment(clouds: list[PointCloud], part: list[Stage], targets: list[str]
     workdir.mkdir()
     timings = report.timings
     t = time.perf_counter()
-    tiled = TiledCloud(clouds, workdir)
+    tiled = TiledCloud(clouds, workdir, metric=any(s.metric for s in part))
     tiled.decode(progress=progress)
     if context is not None:
         tiled.context = context(tiled.origin)

@@ -43,12 +43,15 @@ def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin:
 
 
 
-def metric_factors(cloud: PointCloud) -> tuple[float, float]:
+def metric_factors(cloud: PointCloud, metric: bool = True) -> tuple[float, float]:
     """(xy, z) metres per coordinate unit; refuses angular coordinates (a file without points has
-    nothing to measure: its output is an empty file, whatever its CRS)."""
+    nothing to measure: its output is an empty file, whatever its CRS), unless the work measures nothing
+    (``metric`` False: translate), which then takes a degree for a unit."""
     if cloud.point_count == 0:
         return 1.0, 1.0
     crs = cloud.crs
+    if not metric and (crs.geographic or crs.metres_per_unit is None):
+        return 1.0, crs.z_metres_per_unit or 1.0
     if crs.geographic or crs.metres_per_unit is None:
         raise OptionError(
             f"{cloud.name}: coordinates are in degrees ({crs.name}); radii and tiles need a projected CRS in "

@@ -43,11 +43,12 @@ def crs_key(cloud: PointCloud) -> tuple:
     return (crs.epsg, crs.name, crs.metres_per_unit, crs.z_metres_per_unit)
 
 
-def index(clouds: Sequence[PointCloud]) -> list[Entry]:
-    """The catalog's index; refuses files that cannot be neighbours (another CRS or unit)."""
+def index(clouds: Sequence[PointCloud], metric: bool = True) -> list[Entry]:
+    """The catalog's index; refuses files that cannot be neighbours (another CRS or unit), and files in degrees
+    unless no stage measures (``metric`` False: translate)."""
     entries = []
     for c in clouds:
-        f = metric_factors(c)
+        f = metric_factors(c, metric)
         lo = np.asarray(c.header.mins[:2], float) * f[0]
         hi = np.asarray(c.header.maxs[:2], float) * f[0]
         entries.append(Entry(c.name, (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])), c.point_count, f))

@@ -80,11 +80,11 @@ class TiledCloud:
     halo : the halo width in metres.
     """
 
-    def __init__(self, clouds: Sequence[PointCloud], workdir: Path) -> None:
+    def __init__(self, clouds: Sequence[PointCloud], workdir: Path, metric: bool = True) -> None:
         self.clouds = list(clouds)
         self.workdir = Path(workdir)
         self.offsets = np.concatenate([[0], np.cumsum([c.point_count for c in self.clouds])]).astype(np.int64)
-        self.factors = [metric_factors(c) for c in self.clouds]
+        self.factors = [metric_factors(c, metric) for c in self.clouds]  # metric False: no stage measures
         self.stores: list[RecordStore] = []
         self.tiles: list[Tile] = []
         self.halo = 0.0

@@ -65,6 +65,7 @@ class TranslateStage(Stage):
     """Selection and reprojection, chunk by chunk (no tiles)."""
 
     name = "translate"
+    metric = False  # selection and reprojection measure nothing: a file in degrees is translated too
 
     def __init__(self, cfg: TranslateConfig) -> None:
         self.cfg = cfg
