@@ -210,3 +210,21 @@ def test_benchmark_plot_of_a_stage_that_draws_none_is_refused(tmp_path, no_work)
     res = invoke("benchmark", "--stage", "filter", "--input", SMALL, "--plot", tmp_path / "f.png")
     one_error(res, "benchmark", "--plot", "--stage sample")
     assert not (tmp_path / "f.png").exists()
+
+
+@pytest.mark.parametrize("name", ["both.las", "both.LAZ", "both.copc.laz", "both.ply"])
+def test_several_inputs_into_a_point_file_name_are_refused(tmp_path, name):
+    """Several inputs are a catalog, one output each in the -o folder: '-o both.las' made a folder named
+    'both.las' holding the two files, exit 0, where a merge was meant."""
+    other = tmp_path / "other.las"
+    shutil.copy(SMALL, other)
+    res = invoke("translate", SMALL, other, "-o", tmp_path / name)
+    one_error(res, "translate", name, "--catalog merge")
+    assert not (tmp_path / name).exists()
+    res = invoke("translate", "-q", SMALL, other, "-o", tmp_path / name, "--catalog", "merge")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / name).is_file()
+    (tmp_path / "tiles.las").mkdir()  # an existing folder of that name is a folder: the catalog goes into it
+    res = invoke("translate", "-q", SMALL, other, "-o", tmp_path / "tiles.las")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "tiles.las" / "other.las").is_file()

@@ -103,6 +103,7 @@ def execute(command: str, stage_args: list[tuple[str, dict]], options: BatchOpti
     header box is outside it and crops the others in its file jobs.
     Returns the single run's report, or None after a catalog run (whose summary is said here)."""
     from fgcloud.io import open_clouds
+    from fgcloud.io.writer import FORMATS
 
     output, crop, quiet, report, say = options.output, options.crop, options.quiet, options.report, feedback.say
     if not output.strip():  # -o "$OUT" with OUT unset named the current folder: a catalog run into it
@@ -119,6 +120,10 @@ def execute(command: str, stage_args: list[tuple[str, dict]], options: BatchOpti
                           ".copc.laz or .ply)")
     if mode == "per-file" and output == "-":
         raise OptionError("-o -: a catalog writes one file per input into a folder; give -o FOLDER")
+    if mode == "per-file" and not names_folder(output) and Path(output).suffix.lower().lstrip(".") in FORMATS:
+        # a new folder named like a point file is the user's merge gone wrong (-o both.las: a folder 'both.las')
+        raise OptionError(f"-o {output}: a point file's name, and {len(paths)} inputs are a catalog (one output "
+                          "each, into a folder): add --catalog merge for one file, or give -o FOLDER/")
     with open_clouds(paths, options.tmp_dir, crop=crop if mode != "per-file" else None,
                      skip_outside=mode == "merge") as clouds:
         outside = []
