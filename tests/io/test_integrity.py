@@ -381,6 +381,30 @@ def test_internal_waveform_data_follows_the_points(tmp_path, minor):
         assert data[start : start + len(record)] == record, "field 227 must point at the waveform record"
 
 
+
+def test_a_las13_laz_with_waveforms_gives_them_back(tmp_path):
+    """fgcloud writes LAS 1.3's waveform record after the compressed points, but read it back as 'not after the
+    points; it is not copied': LAS -> LAZ -> LAS lost the waveforms, and the LAS kept field 227 and bit 1, so its
+    header sent a reader into the point records for them."""
+    import struct
+
+    src = tmp_path / "wave.las"
+    record = _waveform_file(src, 3)
+    assert invoke("translate", "-q", src, "-o", tmp_path / "w.laz").exit_code == 0
+    res = invoke("translate", tmp_path / "w.laz", "-o", tmp_path / "back.las", "-q")
+    assert res.exit_code == 0 and "waveform" not in res.output, res.output
+    data = (tmp_path / "back.las").read_bytes()
+    start = struct.unpack_from("<Q", data, 227)[0]
+    assert data[start:] == record and struct.unpack_from("<H", data, 6)[0] & 0x2
+    # a record that cannot be copied (field 227 inside the points) is not claimed by the output
+    bad = bytearray(src.read_bytes())
+    struct.pack_into("<Q", bad, 227, struct.unpack_from("<I", bad, 96)[0] + 40)
+    (tmp_path / "bad.las").write_bytes(bytes(bad))
+    res = invoke("translate", tmp_path / "bad.las", "-o", tmp_path / "bad_out.las", "-q")
+    assert res.exit_code == 0 and "not copied" in res.output, res.output
+    data = (tmp_path / "bad_out.las").read_bytes()
+    assert struct.unpack_from("<Q", data, 227)[0] == 0 and not struct.unpack_from("<H", data, 6)[0] & 0x2
+
 @pytest.mark.parametrize("struct, name", [(0, b"intensity"), (2, b"Infrared")])
 def test_an_extra_bytes_name_repeating_another_is_one_line(tmp_path, struct, name):
     # found by the full fuzz run: crop_duplicate.laz with its Extra Bytes struct 1 named 'intensity' (a standard

@@ -130,6 +130,7 @@ class LasSink:
         count, minor = self._count, self._minor
         if minor < 4 and count > _U32_MAX:
             raise OutputError(f"LAS 1.{minor} cannot hold {count} points (at most {_U32_MAX}); write LAS 1.4")
+        waves = False  # whether this file holds a waveform data packet record
         if self._layout.waveform is not None:  # LAS 1.3: the waveform record follows the points
             import shutil
 
@@ -138,12 +139,17 @@ class LasSink:
             with open(source, "rb") as f:
                 f.seek(start)
                 shutil.copyfileobj(f, self._dest, 1 << 20)
+            waves = True
         if self._evlrs:
             struct.pack_into("<Q", head, 235, self._dest.tell())
             for v in self._evlrs:
                 if v.user_id == "LASF_Spec" and v.record_id == 65535:  # LAS 1.4 waveform data packet record
                     struct.pack_into("<Q", head, 227, self._dest.tell())
+                    waves = True
                 self._dest.write(v.to_bytes())
+        if minor >= 3 and not waves:  # none copied: the input's field 227 and "internal" bit would point into points
+            struct.pack_into("<Q", head, 227, 0)
+            struct.pack_into("<H", head, 6, struct.unpack_from("<H", head, 6)[0] & ~0x2)
         elif minor >= 4:
             struct.pack_into("<Q", head, 235, 0)
         if minor >= 4:

@@ -371,12 +371,13 @@ MAX_CHUNK_POINTS = 5_000_000
 
 
 def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: int, count: int, file_size: int,
-                       name: str) -> None:
+                       name: str) -> int | None:
     """The LAZ chunk table must fit the file and the declared points before lazrs reads it: lazrs
     allocates 16 bytes per declared chunk up front, and aborts the process (not an exception) when
-    that fails, or panics on a chunk size that does not match the table."""
+    that fails, or panics on a chunk size that does not match the table. Returns the table's offset (the
+    compressed points lie before it), None without points."""
     if count == 0:
-        return
+        return None
     (chunk_size,) = struct.unpack_from("<I", laszip.data, 12)
     variable = chunk_size == 0xFFFFFFFF
     if not variable and chunk_size > MAX_CHUNK_POINTS:
@@ -408,13 +409,14 @@ def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: i
     if variable:  # at most one chunk a point, and an empty last one (lazrs's ``done`` after the last node of a COPC)
         if n_chunks > count + 1:
             raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks for {count:,} points")
-        return
+        return table
     expected = -(-count // chunk_size)
     if n_chunks < expected:
         raise InputError(f"{name}: truncated: header declares {count:,} points, its {n_chunks:,} LAZ chunks of "
                          f"{chunk_size:,} hold at most {n_chunks * chunk_size:,}")
     if n_chunks > expected + 1:
         raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks of {chunk_size:,} points for {count:,} points")
+    return table
 
 
 #: points a LAS stream on stdin may declare: more than any survey's file (10^12 points is 20 TB of records)
@@ -525,9 +527,11 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
                              + (f"header and VLRs (byte {offset})" if start_evlr < offset else
                                 f"point records (byte {points_end})"))
     evlrs = _read_evlrs(path, start_evlr, n_evlrs, file_size, name) if minor >= 4 else []
+    table = None
     if compressed:
         _check_laszip(vlrs, point_format, record_length, name)
-        _check_chunk_table(path, [v for v in vlrs if v.is_laszip][0], offset, record_length, count, file_size, name)
+        table = _check_chunk_table(path, [v for v in vlrs if v.is_laszip][0], offset, record_length, count,
+                                   file_size, name)
     first = RECORD_BYTES[point_format]
     actual = record_length - first
     eb_index = [i for i, v in enumerate(vlrs) if v.is_extra_bytes]
@@ -552,8 +556,9 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
     (encoding,) = struct.unpack_from("<H", head, 6)
     if minor == 3 and encoding & 0x2:  # internal waveform data packets, after the points
         (wstart,) = struct.unpack_from("<Q", head, 227)
-        points_end = offset + count * record_length
-        if not compressed and points_end <= wstart < file_size:
+        # compressed points end before their chunk table (fgcloud's LAZ puts the waveforms after it)
+        points_end = (table + 8 if table is not None else offset) if compressed else offset + count * record_length
+        if points_end <= wstart < file_size:
             waveform = (str(path), int(wstart), int(file_size - wstart))
         elif wstart:
             warnings.append(f"{name}: its waveform data packet record (byte {wstart}) is not after the points; "
