@@ -136,9 +136,10 @@ def render(clouds: Sequence, by: str = "class", size: int = 2048, progress=None,
     if not live:
         raise InputError(f"{clouds[0].name}: no points to draw" if len(clouds) == 1 else
                          f"the {len(clouds)} inputs have no points to draw")
-    units = {c.crs.name for c in live if c.crs.name}
-    if len(units) > 1:
-        raise InputError(f"the inputs are in {len(units)} different CRSs ({', '.join(sorted(units)[:3])}): a preview "
+    crss = {c.crs.key: c.crs.name for c in live if c.crs.name}  # one EPSG code under two names is one CRS
+    units = set(crss.values())
+    if len(crss) > 1:
+        raise InputError(f"the inputs are in {len(crss)} different CRSs ({', '.join(sorted(units)[:3])}): a preview "
                          "draws one CRS; preview them one by one")
     x0, y0, x1, y1 = extent(live)
     span = max(x1 - x0, y1 - y0)

@@ -195,6 +195,37 @@ def test_range_over_a_dimension_of_the_second_extra_bytes_vlr(tmp_path):
     assert res.exit_code == 2 and "Deviation, confidence" in one_line(res)
 
 
+
+def test_one_epsg_code_under_two_names_is_one_crs(tmp_path):
+    """IGN files in EPSG:2154 name it 'RGF93 / Lambert-93' or, written with a later EPSG database, 'RGF93 v1 /
+    Lambert-93': a catalog, a merge and a preview of two of them were refused ('its CRS differs')."""
+    from laspy.vlrs.vlrlist import VLRList
+
+    from fgcloud.preview import render
+
+    files = [shared("io/crop_duplicate.laz"), shared(IGN)]
+    clouds = [open_cloud(f) for f in files]
+    assert [c.crs.epsg for c in clouds] == [2154, 2154] and clouds[0].crs.name != clouds[1].crs.name
+    res = invoke("translate", "-q", *files, "-o", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.laz")) == sorted(f.name for f in files)
+    assert render(clouds, size=64)[:4] == b"\x89PNG"
+    # a merge needs one record layout: the tile again, its CRS written under crop_duplicate's older name
+    las = laspy.read(files[1])
+    las.header.vlrs = VLRList([v for v in las.header.vlrs if v.record_id not in (2112, 34735, 34736, 34737)]
+                              + [v for v in laspy.read(files[0]).header.vlrs if v.record_id == 2112])
+    las.write(tmp_path / "old_name.laz")
+    assert open_cloud(tmp_path / "old_name.laz").crs.name == clouds[0].crs.name
+    res = invoke("translate", "-q", files[1], tmp_path / "old_name.laz", "-o", tmp_path / "merged.laz",
+                 "--catalog", "merge")
+    assert res.exit_code == 0, res.output
+    assert len(laspy.read(tmp_path / "merged.laz").points) == 2 * clouds[1].point_count
+    res = invoke("translate", "-q", files[0], shared("io/test1_4.las"), "-o", tmp_path / "other")
+    assert res.exit_code == 2 and "differs" in one_line(res)  # another code is still another CRS
+    for c in clouds:
+        c.close()
+
+
 def test_a_catalog_and_a_merge(tmp_path):
     files = [shared(f"{TILES}/test_data_77055_627755_LA93_IGN69.laz"),
              shared(f"{TILES}/test_data_77060_627755_LA93_IGN69.laz")]

@@ -32,6 +32,13 @@ class CrsInfo:
     def assumed_metres(self) -> bool:
         return self.name is None
 
+    @property
+    def key(self) -> tuple:
+        """What two files share when they share a CRS: its EPSG code where it has one (the name is the writer's
+        EPSG database's: 'RGF93 / Lambert-93', later 'RGF93 v1 / Lambert-93', both EPSG:2154), else its name;
+        and its units."""
+        return (self.epsg if self.epsg is not None else self.name, self.metres_per_unit, self.z_metres_per_unit)
+
 
 UNKNOWN = CrsInfo(None, None, None, 1.0, 1.0, False, "none")
 

@@ -410,7 +410,7 @@ def check_mergeable(clouds: Sequence[PointCloud]) -> None:
             problem = "extra dimensions"
         elif not np.array_equal(c.header.scales, first.header.scales):
             problem = "coordinate scales"
-        elif c.crs.name != first.crs.name or c.crs.metres_per_unit != first.crs.metres_per_unit:
+        elif c.crs.key != first.crs.key:
             problem = "CRS or unit"
         if problem:
             raise OptionError(f"{c.name} cannot be merged with {first.name}: its {problem} differs; use --catalog "

@@ -39,8 +39,7 @@ class Entry:
 
 
 def crs_key(cloud: PointCloud) -> tuple:
-    crs = cloud.crs
-    return (crs.epsg, crs.name, crs.metres_per_unit, crs.z_metres_per_unit)
+    return cloud.crs.key
 
 
 def index(clouds: Sequence[PointCloud], metric: bool = True) -> list[Entry]:
