@@ -159,6 +159,24 @@ def test_scale_comment_that_fits_is_used(tmp_path):
     np.testing.assert_array_equal(points.x, XYZ["x"])
 
 
+
+def test_coordinates_finer_than_the_grid_are_said(tmp_path):
+    """x/y/z become LAS integers at 1 mm: PDAL's text_extradim.ply (z = 0.00640115, a float32) came out as 0.006,
+    and segment PLY -> PLY moved every such point without a word. Coordinates whose own precision is coarser
+    than the grid (float32 at 10^5 m, integers, an fgcloud PLY) are not worth a warning."""
+    cloud = open_cloud(shared("io/ply/text_extradim.ply"))
+    assert any("1 mm grid: 1 point moved, by up to 0.0005" in w for w in cloud.warnings), cloud.warnings
+    for quiet in ("io/ply/simple_binary.ply", "io/ply/mesh.ply"):
+        assert not any("grid" in w for w in open_cloud(shared(quiet)).warnings)
+    big = {"x": np.array([652000.1, 652000.3], "f4"), "y": np.array([6862000.2, 6862000.9], "f4"),
+           "z": np.array([35.5, 36.25], "f4")}  # float32 spacing 0.0625 m and 0.5 m: the grid keeps them
+    assert not any("grid" in w for w in read(write_ply(tmp_path / "big.ply", big))[0].warnings)
+    fine = {**XYZ, "x": np.array([1.0, 2.0004, 3.0])}
+    assert any("1 mm grid" in w for w in read(write_ply(tmp_path / "fine.ply", fine))[0].warnings)
+    copy_file(shared("io/ply/text_extradim.ply"), tmp_path / "back.ply", "ply")  # fgcloud's own PLY: on its grid
+    assert not any("grid" in w for w in open_cloud(tmp_path / "back.ply").warnings)
+
+
 # -- item 4: scaled extra dimensions --------------------------------------------------------------------
 
 def with_scaled_dims(src: Path, dst: Path) -> laspy.LasData:

@@ -417,6 +417,24 @@ def _grid(xyz: np.ndarray, claims: _Claims, name: str) -> tuple[np.ndarray, np.n
     return scale, offset, stored.astype(np.int32)
 
 
+def _rounding_note(vertex, props: dict, xyz: np.ndarray, stored: np.ndarray, header, name: str) -> list[str]:
+    """A warning when the LAS grid moves coordinates by more than their own precision (a float32 at 10^5 m is
+    coarser than 1 mm, and nothing is lost; a float32 of a few metres, or a double, is finer). ``xyz`` (N, 3)."""
+    if not len(xyz):
+        return []
+    back = stored * header.scales + header.offsets  # (N, 3), what the points become
+    moved = np.abs(back - xyz)
+    own = np.stack([np.spacing(np.abs(np.asarray(vertex[props[a]]))).astype(np.float64)
+                    if np.asarray(vertex[props[a]]).dtype.kind == "f" else np.zeros(len(xyz)) for a in "xyz"], axis=1)
+    lost = moved > np.maximum(own, 4 * np.spacing(np.abs(xyz) + np.abs(header.offsets)))  # beyond float round-off
+    if not lost.any():
+        return []
+    n = int(lost.any(axis=1).sum())
+    grid = "1 mm grid" if np.all(header.scales == 0.001) else f"grid of {', '.join(f'{s:g}' for s in header.scales)}"
+    return [f"{name}: x/y/z rounded to LAS integers on a {grid}: {n:,} point{'s' if n > 1 else ''} moved, by up to "
+            f"{float(moved.max()):.2g} (the file holds finer coordinates)"]
+
+
 def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, laspy.ScaleAwarePointRecord, list[str]]:
     """Read a PLY file into a LAS 1.4 header and one point record holding every vertex.
 
@@ -467,6 +485,7 @@ def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, lasp
         except Exception as exc:  # laspy: a name too long, or a type LAS cannot describe
             raise InputError(f"{name}: PLY properties cannot become LAS extra dimensions ({exc})") from None
     header.scales, header.offsets, stored = _grid(xyz, claims, name)
+    notes += _rounding_note(vertex, props, xyz, stored, header, name)
     crs = _comment_crs(ply.comments)
     if crs is not None:
         attach_crs(header, crs)  # GeoTIFF keys where they can say it, else WKT: a CRS without EPSG code too
