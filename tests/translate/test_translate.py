@@ -97,6 +97,22 @@ def test_a_file_in_degrees_is_translated(tmp_path):
     assert res.exit_code == 2 and "degrees" in one_line(res)
 
 
+
+@pytest.mark.parametrize("options", [["--crs", "EPSG:4326", "--allow-geographic"], ["--in-crs", "EPSG:26915"]],
+                         ids=["crs", "in-crs"])
+def test_a_las_1_0_file_gets_its_new_crs_records(tmp_path, options):
+    """laspy makes no LAS 1.0 header: the CRS records of a 1.0 file's output were a traceback (exit 1)."""
+    src = FIXTURES / "1.0_0.las"  # LAS 1.0, point format 0, one point, EPSG:26915
+    res = invoke("translate", "-q", src, "-o", tmp_path / "o.las", *options)
+    assert res.exit_code == 0, res.output
+    a, b = laspy.read(src), laspy.read(tmp_path / "o.las")
+    assert b.header.version == a.header.version and len(b.points) == 1
+    target = int(options[1].split(":")[1])
+    assert b.header.parse_crs().to_epsg() == target
+    x, y = pyproj.Transformer.from_crs(26915, target, always_xy=True).transform(a.x, a.y)
+    np.testing.assert_allclose([b.x[0], b.y[0]], [x[0], y[0]], atol=b.header.scales[0])
+
+
 def test_feet_become_metres_in_z_too(tmp_path):
     src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
     res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")

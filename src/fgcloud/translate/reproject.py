@@ -116,7 +116,8 @@ def crs_vlrs(crs, version: tuple[int, int], point_format: int) -> tuple[list, bo
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
     if point_format < 6 and version < (1, 4):
-        header = laspy.LasHeader(version=f"{version[0]}.{version[1]}", point_format=point_format)
+        # GeoTIFF keys are the same records in LAS 1.0-1.3; laspy makes no header older than 1.2
+        header = laspy.LasHeader(version=f"1.{max(version[1], 2)}", point_format=point_format)
         try:
             header.add_crs(crs, keep_compatibility=True)
             return list(header.vlrs), False
