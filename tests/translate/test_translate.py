@@ -113,6 +113,20 @@ def test_a_las_1_0_file_gets_its_new_crs_records(tmp_path, options):
     np.testing.assert_allclose([b.x[0], b.y[0]], [x[0], y[0]], atol=b.header.scales[0])
 
 
+
+def test_a_compound_crs_into_degrees(tmp_path):
+    """AHN's RD New + NAP height (EPSG:7415) into WGS 84 (+ NAP, Z kept): PROJ's transform_bounds takes no
+    compound geographic CRS, and the output's offsets were a ProjError traceback (exit 1)."""
+    src = shared("als/nl/ahn_2463_9714.laz")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "geo.laz", "--crs", "EPSG:4326", "--allow-geographic")
+    assert res.exit_code == 0, res.output
+    a, geo = laspy.read(src), laspy.read(tmp_path / "geo.laz")
+    lon, lat = pyproj.Transformer.from_crs(7415, 4326, always_xy=True).transform(a.x, a.y)
+    # within 1e-8 degrees (1.1 mm): PROJ's compound pipeline and its 2D one differ by up to 4e-9
+    assert np.abs(np.asarray(geo.x) - lon).max() <= 1e-8 and np.abs(np.asarray(geo.y) - lat).max() <= 1e-8
+    np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))
+
+
 def test_feet_become_metres_in_z_too(tmp_path):
     src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
     res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")

@@ -241,7 +241,10 @@ def plan(cloud, target, source_override=None, allow_angular: bool = False) -> Re
     z_factor = _metres_per_unit(source, 2) / _metres_per_unit(target, 2) if flat else 1.0
     lo, hi = np.asarray(h.mins, float), np.asarray(h.maxs, float)
     if cloud.point_count:
-        box = transformer.transform_bounds(lo[0], lo[1], hi[0], hi[1], densify_pts=21)
+        # the box through the horizontal parts: PROJ's transform_bounds takes no compound geographic CRS
+        # (RD New + NAP into WGS 84 + NAP), and heights do not move a box
+        flat_box = pyproj.Transformer.from_crs(_horizontal(source), _horizontal(target), always_xy=True)
+        box = flat_box.transform_bounds(lo[0], lo[1], hi[0], hi[1], densify_pts=21)
         if not all(math.isfinite(b) for b in box):
             raise OptionError(f"{cloud.name}: its box has no image in {target.name}")
         offsets[0], offsets[1] = round((box[0] + box[2]) / 2), round((box[1] + box[3]) / 2)
