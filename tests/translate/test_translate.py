@@ -127,6 +127,21 @@ def test_a_compound_crs_into_degrees(tmp_path):
     np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))
 
 
+
+def test_a_3d_geographic_target_is_written_as_wkt2(tmp_path):
+    """WGS 84 3D (EPSG:4979) has no WKT 1: pyproj raises rather than returning nothing, and the CRS record of a
+    LAS 1.4 output was a CRSError traceback (exit 1)."""
+    src = shared(IGN)
+    res = invoke("translate", "-q", src, "-o", tmp_path / "geo3d.laz", "--crs", "EPSG:4979", "--allow-geographic")
+    assert res.exit_code == 0, res.output
+    geo = laspy.read(tmp_path / "geo3d.laz")
+    assert geo.header.parse_crs().to_epsg() == 4979 and geo.header.global_encoding.wkt
+    a = laspy.read(src)
+    lon, lat, h = pyproj.Transformer.from_crs(2154, 4979, always_xy=True).transform(a.x, a.y, a.z)
+    assert np.abs(np.asarray(geo.x) - lon).max() <= geo.header.scales[0]
+    assert np.abs(np.asarray(geo.z) - h).max() <= geo.header.scales[2]
+
+
 def test_feet_become_metres_in_z_too(tmp_path):
     src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
     res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")

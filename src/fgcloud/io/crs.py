@@ -64,6 +64,17 @@ def crs_from_line(line: str):
         return None
 
 
+def wkt_of(crs) -> str:
+    """``crs`` as WKT 1 as GDAL writes it where that can say it (what LAS 1.0-1.3 readers of WKT records expect),
+    else WKT 2: pyproj raises for a CRS WKT 1 cannot hold (WGS 84 3D, EPSG:4979) or returns nothing."""
+    import pyproj
+
+    try:
+        return crs.to_wkt("WKT1_GDAL") or crs.to_wkt()
+    except pyproj.exceptions.CRSError:
+        return crs.to_wkt()
+
+
 def attach_crs(header: laspy.LasHeader, crs) -> None:
     """Give ``header`` the CRS ``crs`` so that every later read finds it: GeoTIFF keys where laspy writes
     them (LAS before 1.4, point formats 0-5) and can, else a WKT VLR. laspy's GeoTIFF keys need an EPSG
@@ -75,9 +86,8 @@ def attach_crs(header: laspy.LasHeader, crs) -> None:
         pass
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
-    # WKT 1 as GDAL writes it where it can say the CRS: what LAS 1.0-1.3 readers of WKT records expect
     # (translate.reproject.crs_vlrs makes the same choice)
-    header.vlrs.append(WktCoordinateSystemVlr(crs.to_wkt("WKT1_GDAL") or crs.to_wkt()))
+    header.vlrs.append(WktCoordinateSystemVlr(wkt_of(crs)))
     if header.version.minor >= 4:
         header.global_encoding.wkt = True
 

@@ -33,6 +33,7 @@ import numpy as np
 from laspy.vlrs.vlrlist import VLRList
 
 from fgcloud.errors import InputError, OptionError, OutputError
+from fgcloud.io.crs import wkt_of
 from fgcloud.io.layout import RawVlr
 
 #: ground length of one degree, at most (a degree of latitude near the poles): degrees' scales are chosen
@@ -123,8 +124,7 @@ def crs_vlrs(crs, version: tuple[int, int], point_format: int) -> tuple[list, bo
             return list(header.vlrs), False
         except Exception:  # GeoTIFF keys cannot express every CRS (no EPSG code): WKT then
             pass
-    wkt = crs.to_wkt("WKT1_GDAL") or crs.to_wkt()
-    return [WktCoordinateSystemVlr(wkt)], version >= (1, 4)
+    return [WktCoordinateSystemVlr(wkt_of(crs))], version >= (1, 4)
 
 
 def _raw(vlr) -> RawVlr:
