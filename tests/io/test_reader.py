@@ -112,6 +112,25 @@ def test_records_past_the_header_count_are_said(tmp_path, rel, at):
     assert f"10 point records past the {count - 10:,} the header declares" in line, line
     assert laspy.read(tmp_path / "out.las").header.point_count == count - 10
 
+
+def test_laz_chunks_past_the_header_count_are_said(tmp_path):
+    """The LAZ form: 100,000 points in two chunks of 50,000, the header patched to 30,000. The chunk table's
+    tolerated extra chunk (an empty last one, from some writers) held 50,000 points; 70,000 were dropped
+    silently. An empty last chunk stays quiet."""
+    import struct
+
+    las = laspy.read(shared("bench/bcts/bcts_1.laz"))
+    las.points = las.points[:100_000]
+    las.write(tmp_path / "full.laz")
+    data = bytearray((tmp_path / "full.laz").read_bytes())
+    struct.pack_into("<I", data, 107, 30_000)
+    (tmp_path / "short.laz").write_bytes(bytes(data))
+    cloud = open_cloud(tmp_path / "short.laz")
+    assert sum(len(c) for c in cloud.chunks()) == 30_000
+    assert any("points past the 30,000 the header declares" in w for w in cloud.warnings), cloud.warnings
+    assert not any("header declares" in w for w in open_cloud(tmp_path / "full.laz").warnings)
+
+
 def test_bad_vlr_count_still_reads_its_points():
     cloud = open_cloud(FIXTURES / "bad_vlr_count.las")
     assert sum(len(c) for c in cloud.chunks(4)) == 10

@@ -229,6 +229,31 @@ def _stdin_to_temp(tmp_dir: str | None = None):
     return folder, path
 
 
+def _chunks_past_count(path: Path, layout: Layout, name: str) -> list[str]:
+    """LAZ's form of records past the header's count (``io.layout`` says the LAS one): the chunk table may list
+    one chunk more than a count in fixed-size chunks needs (an empty last one, from some writers); one that
+    holds at least its raw first point holds points that are not read."""
+    import struct
+
+    laszip = next((v for v in layout.vlrs if v.is_laszip), None)
+    count = layout.point_count
+    if not layout.compressed or laszip is None or not count:
+        return []
+    (chunk_size,) = struct.unpack_from("<I", laszip.data, 12)
+    if chunk_size == 0xFFFFFFFF:  # variable chunks (COPC): the table says each chunk's count, io.layout checks it
+        return []
+    import lazrs
+
+    with reraise_as_input_error(name, "cannot read its LAZ chunk table"), open(path, "rb") as f:
+        f.seek(layout.offset_to_points)
+        table = lazrs.read_chunk_table(f, lazrs.LazVlr(laszip.data))  # [(points, bytes)] per chunk
+    past = [size for _, size in table[-(-count // chunk_size):] if size >= layout.record_length]
+    if not past:
+        return []
+    return [f"{name}: its LAZ chunk table holds points past the {count:,} the header declares (up to "
+            f"{len(past) * chunk_size:,} more); they are not read"]
+
+
 def open_cloud(source: str | Path, tmp_dir: str | None = None) -> PointCloud:
     """Open and validate one input; ``-`` reads a LAS/LAZ/PLY stream from stdin (copied into a work
     folder under ``tmp_dir``)."""
@@ -266,7 +291,8 @@ def open_cloud(source: str | Path, tmp_dir: str | None = None) -> PointCloud:
             with laspy.open(path) as reader:
                 header = copy.deepcopy(reader.header)
         fmt = "laz" if layout.compressed else "las"
-        cloud = PointCloud(name, path, fmt, header, layout, list(layout.warnings), identity, _temp=temp)
+        notes = list(layout.warnings) + _chunks_past_count(path, layout, name)
+        cloud = PointCloud(name, path, fmt, header, layout, notes, identity, _temp=temp)
         cloud.warnings.extend(crs_warnings(cloud))
         return cloud
     except BaseException:
