@@ -127,7 +127,8 @@ def test_laz_chunks_past_the_header_count_are_said(tmp_path):
     (tmp_path / "short.laz").write_bytes(bytes(data))
     cloud = open_cloud(tmp_path / "short.laz")
     assert sum(len(c) for c in cloud.chunks()) == 30_000
-    assert any("points past the 30,000 the header declares" in w for w in cloud.warnings), cloud.warnings
+    assert any("points past the 30,000 the header declares (up to 70,000 more)" in w for w in cloud.warnings), \
+        cloud.warnings
     assert not any("header declares" in w for w in open_cloud(tmp_path / "full.laz").warnings)
 
 

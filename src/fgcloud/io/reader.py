@@ -247,11 +247,13 @@ def _chunks_past_count(path: Path, layout: Layout, name: str) -> list[str]:
     with reraise_as_input_error(name, "cannot read its LAZ chunk table"), open(path, "rb") as f:
         f.seek(layout.offset_to_points)
         table = lazrs.read_chunk_table(f, lazrs.LazVlr(laszip.data))  # [(points, bytes)] per chunk
-    past = [size for _, size in table[-(-count // chunk_size):] if size >= layout.record_length]
+    declared = -(-count // chunk_size)  # chunks the count needs
+    past = [size for _, size in table[declared:] if size >= layout.record_length]
     if not past:
         return []
-    return [f"{name}: its LAZ chunk table holds points past the {count:,} the header declares (up to "
-            f"{len(past) * chunk_size:,} more); they are not read"]
+    more = declared * chunk_size - count + len(past) * chunk_size  # the last declared chunk's rest, and the others
+    return [f"{name}: its LAZ chunk table holds points past the {count:,} the header declares (up to {more:,} "
+            "more); they are not read"]
 
 
 def open_cloud(source: str | Path, tmp_dir: str | None = None) -> PointCloud:
