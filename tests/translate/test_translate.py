@@ -75,6 +75,73 @@ def test_a_geographic_target_needs_to_be_asked_for(tmp_path):
     np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))  # heights stay metres
 
 
+
+def test_a_file_in_degrees_is_translated(tmp_path):
+    """translate measures nothing in metres: a file in degrees converts and reprojects. It was refused ('radii
+    and tiles need a projected CRS ... reproject the file first'), so the --allow-geographic output of the test
+    above could not be translated back, nor io/epsg_4326.las reprojected or even written as LAZ."""
+    src = shared("io/epsg_4326.las")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "same.laz")
+    assert res.exit_code == 0, res.output
+    assert read_raw(tmp_path / "same.laz").records.tobytes() == read_raw(src).records.tobytes()
+    res = invoke("translate", "-q", src, "-o", tmp_path / "utm.laz", "--crs", "EPSG:32615", "--range", "Z[:60]")
+    assert res.exit_code == 0, res.output
+    a, utm = laspy.read(src), laspy.read(tmp_path / "utm.laz")
+    keep = np.asarray(a.z) <= 60
+    assert 0 < keep.sum() < len(keep) and len(utm.points) == keep.sum()
+    x, y = pyproj.Transformer.from_crs(4326, 32615, always_xy=True).transform(np.asarray(a.x)[keep],
+                                                                             np.asarray(a.y)[keep])
+    assert np.abs(np.asarray(utm.x) - x).max() <= utm.header.scales[0]
+    assert np.abs(np.asarray(utm.y) - y).max() <= utm.header.scales[1]
+    res = invoke("segment", "-q", src, "-o", tmp_path / "seg.laz")  # a stage that measures still refuses
+    assert res.exit_code == 2 and "degrees" in one_line(res)
+
+
+
+@pytest.mark.parametrize("options", [["--crs", "EPSG:4326", "--allow-geographic"], ["--in-crs", "EPSG:26915"]],
+                         ids=["crs", "in-crs"])
+def test_a_las_1_0_file_gets_its_new_crs_records(tmp_path, options):
+    """laspy makes no LAS 1.0 header: the CRS records of a 1.0 file's output were a traceback (exit 1)."""
+    src = FIXTURES / "1.0_0.las"  # LAS 1.0, point format 0, one point, EPSG:26915
+    res = invoke("translate", "-q", src, "-o", tmp_path / "o.las", *options)
+    assert res.exit_code == 0, res.output
+    a, b = laspy.read(src), laspy.read(tmp_path / "o.las")
+    assert b.header.version == a.header.version and len(b.points) == 1
+    target = int(options[1].split(":")[1])
+    assert b.header.parse_crs().to_epsg() == target
+    x, y = pyproj.Transformer.from_crs(26915, target, always_xy=True).transform(a.x, a.y)
+    np.testing.assert_allclose([b.x[0], b.y[0]], [x[0], y[0]], atol=b.header.scales[0])
+
+
+
+def test_a_compound_crs_into_degrees(tmp_path):
+    """AHN's RD New + NAP height (EPSG:7415) into WGS 84 (+ NAP, Z kept): PROJ's transform_bounds takes no
+    compound geographic CRS, and the output's offsets were a ProjError traceback (exit 1)."""
+    src = shared("als/nl/ahn_2463_9714.laz")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "geo.laz", "--crs", "EPSG:4326", "--allow-geographic")
+    assert res.exit_code == 0, res.output
+    a, geo = laspy.read(src), laspy.read(tmp_path / "geo.laz")
+    lon, lat = pyproj.Transformer.from_crs(7415, 4326, always_xy=True).transform(a.x, a.y)
+    # within 1e-8 degrees (1.1 mm): PROJ's compound pipeline and its 2D one differ by up to 4e-9
+    assert np.abs(np.asarray(geo.x) - lon).max() <= 1e-8 and np.abs(np.asarray(geo.y) - lat).max() <= 1e-8
+    np.testing.assert_array_equal(np.asarray(geo.z), np.asarray(a.z))
+
+
+
+def test_a_3d_geographic_target_is_written_as_wkt2(tmp_path):
+    """WGS 84 3D (EPSG:4979) has no WKT 1: pyproj raises rather than returning nothing, and the CRS record of a
+    LAS 1.4 output was a CRSError traceback (exit 1)."""
+    src = shared(IGN)
+    res = invoke("translate", "-q", src, "-o", tmp_path / "geo3d.laz", "--crs", "EPSG:4979", "--allow-geographic")
+    assert res.exit_code == 0, res.output
+    geo = laspy.read(tmp_path / "geo3d.laz")
+    assert geo.header.parse_crs().to_epsg() == 4979 and geo.header.global_encoding.wkt
+    a = laspy.read(src)
+    lon, lat, h = pyproj.Transformer.from_crs(2154, 4979, always_xy=True).transform(a.x, a.y, a.z)
+    assert np.abs(np.asarray(geo.x) - lon).max() <= geo.header.scales[0]
+    assert np.abs(np.asarray(geo.z) - h).max() <= geo.header.scales[2]
+
+
 def test_feet_become_metres_in_z_too(tmp_path):
     src = shared("als/pdal/autzen_class.las")  # Oregon Lambert in international feet, no vertical CRS
     res = invoke("translate", "-q", src, "-o", tmp_path / "m.laz", "--crs", "EPSG:32610")
@@ -154,6 +221,54 @@ def test_extra_dimensions_survive_a_reprojection(tmp_path):
     assert b.records[:, 12:].tobytes() == a.records[np.asarray(keep)][:, 12:].tobytes()
     eb = [v for v in b.vlrs if v[2:11] == b"LASF_Spec" and v[18:20] == b"\x04\x00"]
     assert eb == [v for v in a.vlrs if v[2:11] == b"LASF_Spec" and v[18:20] == b"\x04\x00"]
+
+
+
+def test_range_over_a_dimension_of_the_second_extra_bytes_vlr(tmp_path):
+    """IGN's 'confidence' is described by the file's second Extra Bytes VLR, which laspy does not read: --range
+    refused it ('the file does not have' it) and offered laspy's 'ExtraBytes' instead."""
+    src = shared("als/ign/las_with_several_extra_byte_bloc.laz")
+    res = invoke("translate", "-q", src, "-o", tmp_path / "c.laz", "--range", "confidence[5:]")
+    assert res.exit_code == 0, res.output
+    raw = read_raw(src)
+    keep = np.asarray(raw.extra("confidence")) >= 5
+    assert 0 < keep.sum() < len(keep)
+    assert read_raw(tmp_path / "c.laz").records.tobytes() == raw.records[keep].tobytes()
+    res = invoke("translate", "-q", src, "-o", tmp_path / "d.laz", "--range", "Confidence[5:]")  # any case
+    assert res.exit_code == 0, res.output
+    res = invoke("translate", "-q", src, "-o", tmp_path / "e.laz", "--range", "trust[1:]")
+    assert res.exit_code == 2 and "Deviation, confidence" in one_line(res)
+
+
+
+def test_one_epsg_code_under_two_names_is_one_crs(tmp_path):
+    """IGN files in EPSG:2154 name it 'RGF93 / Lambert-93' or, written with a later EPSG database, 'RGF93 v1 /
+    Lambert-93': a catalog, a merge and a preview of two of them were refused ('its CRS differs')."""
+    from laspy.vlrs.vlrlist import VLRList
+
+    from fgcloud.preview import render
+
+    files = [shared("io/crop_duplicate.laz"), shared(IGN)]
+    clouds = [open_cloud(f) for f in files]
+    assert [c.crs.epsg for c in clouds] == [2154, 2154] and clouds[0].crs.name != clouds[1].crs.name
+    res = invoke("translate", "-q", *files, "-o", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.laz")) == sorted(f.name for f in files)
+    assert render(clouds, size=64)[:4] == b"\x89PNG"
+    # a merge needs one record layout: the tile again, its CRS written under crop_duplicate's older name
+    las = laspy.read(files[1])
+    las.header.vlrs = VLRList([v for v in las.header.vlrs if v.record_id not in (2112, 34735, 34736, 34737)]
+                              + [v for v in laspy.read(files[0]).header.vlrs if v.record_id == 2112])
+    las.write(tmp_path / "old_name.laz")
+    assert open_cloud(tmp_path / "old_name.laz").crs.name == clouds[0].crs.name
+    res = invoke("translate", "-q", files[1], tmp_path / "old_name.laz", "-o", tmp_path / "merged.laz",
+                 "--catalog", "merge")
+    assert res.exit_code == 0, res.output
+    assert len(laspy.read(tmp_path / "merged.laz").points) == 2 * clouds[1].point_count
+    res = invoke("translate", "-q", files[0], shared("io/test1_4.las"), "-o", tmp_path / "other")
+    assert res.exit_code == 2 and "differs" in one_line(res)  # another code is still another CRS
+    for c in clouds:
+        c.close()
 
 
 def test_a_catalog_and_a_merge(tmp_path):

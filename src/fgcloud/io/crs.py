@@ -32,6 +32,13 @@ class CrsInfo:
     def assumed_metres(self) -> bool:
         return self.name is None
 
+    @property
+    def key(self) -> tuple:
+        """What two files share when they share a CRS: its EPSG code where it has one (the name is the writer's
+        EPSG database's: 'RGF93 / Lambert-93', later 'RGF93 v1 / Lambert-93', both EPSG:2154), else its name;
+        and its units."""
+        return (self.epsg if self.epsg is not None else self.name, self.metres_per_unit, self.z_metres_per_unit)
+
 
 UNKNOWN = CrsInfo(None, None, None, 1.0, 1.0, False, "none")
 
@@ -57,6 +64,17 @@ def crs_from_line(line: str):
         return None
 
 
+def wkt_of(crs) -> str:
+    """``crs`` as WKT 1 as GDAL writes it where that can say it (what LAS 1.0-1.3 readers of WKT records expect),
+    else WKT 2: pyproj raises for a CRS WKT 1 cannot hold (WGS 84 3D, EPSG:4979) or returns nothing."""
+    import pyproj
+
+    try:
+        return crs.to_wkt("WKT1_GDAL") or crs.to_wkt()
+    except pyproj.exceptions.CRSError:
+        return crs.to_wkt()
+
+
 def attach_crs(header: laspy.LasHeader, crs) -> None:
     """Give ``header`` the CRS ``crs`` so that every later read finds it: GeoTIFF keys where laspy writes
     them (LAS before 1.4, point formats 0-5) and can, else a WKT VLR. laspy's GeoTIFF keys need an EPSG
@@ -68,9 +86,8 @@ def attach_crs(header: laspy.LasHeader, crs) -> None:
         pass
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
-    # WKT 1 as GDAL writes it where it can say the CRS: what LAS 1.0-1.3 readers of WKT records expect
     # (translate.reproject.crs_vlrs makes the same choice)
-    header.vlrs.append(WktCoordinateSystemVlr(crs.to_wkt("WKT1_GDAL") or crs.to_wkt()))
+    header.vlrs.append(WktCoordinateSystemVlr(wkt_of(crs)))
     if header.version.minor >= 4:
         header.global_encoding.wkt = True
 

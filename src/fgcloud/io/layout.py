@@ -240,6 +240,23 @@ class Layout:
     def extra_names(self) -> list[str]:
         return [d.name for d in self.extra]
 
+    def extra_values(self, records, name: str) -> np.ndarray | None:
+        """Extra dimension ``name`` of ``records`` (laspy records of this layout), from their bytes: laspy names
+        only the first Extra Bytes VLR's dimensions (IGN writes two; fgcloud adds its own to the last). Scaled
+        where the struct says so, as laspy gives them. (n,), or (n, k) for an array type; None when no struct
+        of a known type has that name."""
+        dim = next((d for d in self.extra if d.name == name and d.dtype is not None), None)
+        if dim is None:
+            return None
+        raw = np.ascontiguousarray(records.array).view(np.uint8).reshape(len(records), -1)
+        k = max(1, dim.dtype.shape[0] if dim.dtype.shape else 1)
+        values = raw[:, dim.offset : dim.offset + dim.size].copy().view(dim.dtype.base).reshape(len(records), k)
+        if dim.options & 0x18:  # bits 3 and 4: scale and offset (3 doubles each, one per element)
+            scale = np.frombuffer(dim.struct_bytes, "<f8", 3, 112)[:k] if dim.options & 0x08 else 1.0
+            offset = np.frombuffer(dim.struct_bytes, "<f8", 3, 136)[:k] if dim.options & 0x10 else 0.0
+            values = values * scale + offset
+        return values[:, 0] if k == 1 else values
+
 
 def _check_number(name: str, what: str, values) -> None:
     for v in values:
@@ -354,12 +371,13 @@ MAX_CHUNK_POINTS = 5_000_000
 
 
 def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: int, count: int, file_size: int,
-                       name: str) -> None:
+                       name: str) -> int | None:
     """The LAZ chunk table must fit the file and the declared points before lazrs reads it: lazrs
     allocates 16 bytes per declared chunk up front, and aborts the process (not an exception) when
-    that fails, or panics on a chunk size that does not match the table."""
+    that fails, or panics on a chunk size that does not match the table. Returns the table's offset (the
+    compressed points lie before it), None without points."""
     if count == 0:
-        return
+        return None
     (chunk_size,) = struct.unpack_from("<I", laszip.data, 12)
     variable = chunk_size == 0xFFFFFFFF
     if not variable and chunk_size > MAX_CHUNK_POINTS:
@@ -391,13 +409,14 @@ def _check_chunk_table(path: Path, laszip: RawVlr, offset: int, record_length: i
     if variable:  # at most one chunk a point, and an empty last one (lazrs's ``done`` after the last node of a COPC)
         if n_chunks > count + 1:
             raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks for {count:,} points")
-        return
+        return table
     expected = -(-count // chunk_size)
     if n_chunks < expected:
         raise InputError(f"{name}: truncated: header declares {count:,} points, its {n_chunks:,} LAZ chunks of "
                          f"{chunk_size:,} hold at most {n_chunks * chunk_size:,}")
     if n_chunks > expected + 1:
         raise InputError(f"{name}: corrupt LAZ: {n_chunks:,} chunks of {chunk_size:,} points for {count:,} points")
+    return table
 
 
 #: points a LAS stream on stdin may declare: more than any survey's file (10^12 points is 20 TB of records)
@@ -508,9 +527,11 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
                              + (f"header and VLRs (byte {offset})" if start_evlr < offset else
                                 f"point records (byte {points_end})"))
     evlrs = _read_evlrs(path, start_evlr, n_evlrs, file_size, name) if minor >= 4 else []
+    table = None
     if compressed:
         _check_laszip(vlrs, point_format, record_length, name)
-        _check_chunk_table(path, [v for v in vlrs if v.is_laszip][0], offset, record_length, count, file_size, name)
+        table = _check_chunk_table(path, [v for v in vlrs if v.is_laszip][0], offset, record_length, count,
+                                   file_size, name)
     first = RECORD_BYTES[point_format]
     actual = record_length - first
     eb_index = [i for i, v in enumerate(vlrs) if v.is_extra_bytes]
@@ -535,12 +556,19 @@ def read_layout(path: Path, file_size: int, name: str | None = None) -> Layout:
     (encoding,) = struct.unpack_from("<H", head, 6)
     if minor == 3 and encoding & 0x2:  # internal waveform data packets, after the points
         (wstart,) = struct.unpack_from("<Q", head, 227)
-        points_end = offset + count * record_length
-        if not compressed and points_end <= wstart < file_size:
+        # compressed points end before their chunk table (fgcloud's LAZ puts the waveforms after it)
+        points_end = (table + 8 if table is not None else offset) if compressed else offset + count * record_length
+        if points_end <= wstart < file_size:
             waveform = (str(path), int(wstart), int(file_size - wstart))
         elif wstart:
             warnings.append(f"{name}: its waveform data packet record (byte {wstart}) is not after the points; "
                             "it is not copied")
+    if not compressed:  # whole records between the declared points and what follows them (EVLRs, waveforms)
+        ends = [file_size, start_evlr if minor >= 4 and n_evlrs else file_size, waveform[1] if waveform else file_size]
+        unread = (min(ends) - offset - count * record_length) // record_length
+        if unread > 0:
+            # (a writer that did not update the count): read as laspy and PDAL read them, but said
+            warnings.append(f"{name}: {unread:,} point records past the {count:,} the header declares are not read")
     return Layout(header=block[:header_size], vlrs=tuple(vlrs), vlr_tail=block[end:offset], evlrs=tuple(evlrs),
                   point_count=int(count), extra=tuple(extra), extra_problem=problem, extra_vlr=used,
                   waveform=waveform, warnings=tuple(warnings))

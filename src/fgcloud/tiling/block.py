@@ -43,12 +43,15 @@ def _metres(raw: np.ndarray, scale: float, offset: float, factor: float, origin:
 
 
 
-def metric_factors(cloud: PointCloud) -> tuple[float, float]:
+def metric_factors(cloud: PointCloud, metric: bool = True) -> tuple[float, float]:
     """(xy, z) metres per coordinate unit; refuses angular coordinates (a file without points has
-    nothing to measure: its output is an empty file, whatever its CRS)."""
+    nothing to measure: its output is an empty file, whatever its CRS), unless the work measures nothing
+    (``metric`` False: translate), which then takes a degree for a unit."""
     if cloud.point_count == 0:
         return 1.0, 1.0
     crs = cloud.crs
+    if not metric and (crs.geographic or crs.metres_per_unit is None):
+        return 1.0, crs.z_metres_per_unit or 1.0
     if crs.geographic or crs.metres_per_unit is None:
         raise OptionError(
             f"{cloud.name}: coordinates are in degrees ({crs.name}); radii and tiles need a projected CRS in "
@@ -64,7 +67,8 @@ def to_block(points: laspy.ScaleAwarePointRecord, factors: tuple[float, float], 
     out = np.empty(len(points), dtype=BLOCK_DTYPE)
     scales, offsets = points.scales, points.offsets
     for d, (axis, name) in enumerate(zip("XYZ", "xyz", strict=True)):
-        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[min(d, 1)], origin[d])
+        # x and y in the plane's unit, z in the height's (factors[d // 2]: 0, 0, 1)
+        out[name] = _metres(np.asarray(points[axis]), scales[d], offsets[d], factors[d // 2], origin[d])
     _attributes(points, out, first_index)
     return out
 

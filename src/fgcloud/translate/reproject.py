@@ -33,6 +33,7 @@ import numpy as np
 from laspy.vlrs.vlrlist import VLRList
 
 from fgcloud.errors import InputError, OptionError, OutputError
+from fgcloud.io.crs import wkt_of
 from fgcloud.io.layout import RawVlr
 
 #: ground length of one degree, at most (a degree of latitude near the poles): degrees' scales are chosen
@@ -116,14 +117,14 @@ def crs_vlrs(crs, version: tuple[int, int], point_format: int) -> tuple[list, bo
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
     if point_format < 6 and version < (1, 4):
-        header = laspy.LasHeader(version=f"{version[0]}.{version[1]}", point_format=point_format)
+        # GeoTIFF keys are the same records in LAS 1.0-1.3; laspy makes no header older than 1.2
+        header = laspy.LasHeader(version=f"1.{max(version[1], 2)}", point_format=point_format)
         try:
             header.add_crs(crs, keep_compatibility=True)
             return list(header.vlrs), False
         except Exception:  # GeoTIFF keys cannot express every CRS (no EPSG code): WKT then
             pass
-    wkt = crs.to_wkt("WKT1_GDAL") or crs.to_wkt()
-    return [WktCoordinateSystemVlr(wkt)], version >= (1, 4)
+    return [WktCoordinateSystemVlr(wkt_of(crs))], version >= (1, 4)
 
 
 def _raw(vlr) -> RawVlr:
@@ -240,7 +241,10 @@ def plan(cloud, target, source_override=None, allow_angular: bool = False) -> Re
     z_factor = _metres_per_unit(source, 2) / _metres_per_unit(target, 2) if flat else 1.0
     lo, hi = np.asarray(h.mins, float), np.asarray(h.maxs, float)
     if cloud.point_count:
-        box = transformer.transform_bounds(lo[0], lo[1], hi[0], hi[1], densify_pts=21)
+        # the box through the horizontal parts: PROJ's transform_bounds takes no compound geographic CRS
+        # (RD New + NAP into WGS 84 + NAP), and heights do not move a box
+        flat_box = pyproj.Transformer.from_crs(_horizontal(source), _horizontal(target), always_xy=True)
+        box = flat_box.transform_bounds(lo[0], lo[1], hi[0], hi[1], densify_pts=21)
         if not all(math.isfinite(b) for b in box):
             raise OptionError(f"{cloud.name}: its box has no image in {target.name}")
         offsets[0], offsets[1] = round((box[0] + box[2]) / 2), round((box[1] + box[3]) / 2)
