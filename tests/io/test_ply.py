@@ -177,6 +177,25 @@ def test_coordinates_finer_than_the_grid_are_said(tmp_path):
     assert not any("grid" in w for w in open_cloud(tmp_path / "back.ply").warnings)
 
 
+def test_rows_past_the_declared_count_are_said(tmp_path):
+    """A PLY whose vertex count was not updated: every PLY reader reads the declared rows only, so the rest is
+    lost without a word unless it is said (ascii: lines past the rows; binary: bytes past them). Files whose
+    body is what their header declares (real ones, fgcloud's own, a mesh with faces) stay quiet."""
+    text = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n" \
+           b"end_header\n1 2 3\n4 5 6\n7 8 9\n"
+    (tmp_path / "more.ply").write_bytes(text)
+    cloud = open_cloud(tmp_path / "more.ply")
+    assert cloud.header.point_count == 2
+    assert any("1 line after the 2 rows its header declares not read" in w for w in cloud.warnings), cloud.warnings
+    binary = write_ply(tmp_path / "b.ply", XYZ)
+    binary.write_bytes(binary.read_bytes() + np.zeros(3, "<f4").tobytes())  # a fourth vertex, undeclared
+    assert any("12 bytes after the 3 rows" in w for w in open_cloud(binary).warnings)
+    copy_file(shared("io/ply/text_extradim.ply"), tmp_path / "back.ply", "ply")
+    for quiet in (shared("io/ply/simple_binary.ply"), shared("io/ply/mesh.ply"), shared("io/ply/text_extradim.ply"),
+                  tmp_path / "back.ply", write_ply(tmp_path / "plain.ply", XYZ)):
+        assert not any("not read" in w for w in open_cloud(quiet).warnings), quiet
+
+
 # -- item 4: scaled extra dimensions --------------------------------------------------------------------
 
 def with_scaled_dims(src: Path, dst: Path) -> laspy.LasData:

@@ -114,16 +114,46 @@ def _check_counts(lines: list[bytes], body_bytes: int, name: str) -> list[tuple[
     return [(label, count) for label, count, _ in elements]
 
 
+def _header_lines(path: Path, name: str) -> tuple[list[bytes], int]:
+    """The header's lines (through ``end_header``'s) and the body's first byte."""
+    with open(path, "rb") as f:
+        head = _read_header_bytes(f, name)
+    end = head.index(b"end_header")
+    eol = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
+    return head[:eol].split(b"\n"), eol
+
+
+def _unread_note(lines: list[bytes], path: Path, eol: int, name: str) -> list[str]:
+    """A note when the body holds more than its elements declare (a count not updated): plyfile reads the
+    declared rows and ignores the rest, as every PLY reader does, so the user must hear of them. ASCII: lines
+    past the declared rows; binary: bytes past them, when no element has a list (else rows have no fixed size)."""
+    binary = any(line.split()[:1] == [b"format"] and line.split()[1:2] != [b"ascii"] for line in lines)
+    rows, row_bytes, lists = 0, 0, False
+    for parts in (line.split() for line in lines):
+        if parts[:1] == [b"element"] and len(parts) == 3:
+            count = int(parts[2])
+            rows += count
+            current = count
+        elif parts[:1] == [b"property"] and len(parts) >= 3 and rows:
+            lists |= parts[1] == b"list"
+            row_bytes += current * _PLY_SIZES.get(parts[1].decode("latin-1"), 1)
+    if binary:
+        extra = path.stat().st_size - eol - row_bytes
+        return [f"{name}: {extra:,} byte{'s' * (extra != 1)} after the {rows:,} rows its header declares not read "
+                "(a count not updated?)"] if extra > 0 and not lists else []
+    with open(path, "rb") as f:
+        f.seek(eol)
+        extra = sum(1 for line in f if line.strip()) - rows
+    return [f"{name}: {extra:,} line{'s' * (extra != 1)} after the {rows:,} rows its header declares not read "
+            "(a count not updated?)"] if extra > 0 else []
+
+
 def _parse(path: Path, name: str):  # -> (plyfile.PlyData, [(element, count)])
     import plyfile
 
-    with open(path, "rb") as f:
-        head = _read_header_bytes(f, name)
-    size = path.stat().st_size
-    end = head.index(b"end_header")
-    eol = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
-    lines = head[:eol].split(b"\n")
-    elements = _check_counts(lines, size - eol, name)
+    lines, eol = _header_lines(path, name)
+    head = b"\n".join(lines)
+    elements = _check_counts(lines, path.stat().st_size - eol, name)
     clean = b"\n".join(line.rstrip(b" \t\r") for line in lines)
     try:
         if clean == head[:eol]:
@@ -453,6 +483,8 @@ def read_ply(path: Path, name: str | None = None) -> tuple[laspy.LasHeader, lasp
         raise InputError(f"{name}: PLY file has no 'vertex' element")
     notes = [f"{name}: {count:,} {label} elements ignored (fgcloud reads the vertices only)"
              for label, count in elements if label != "vertex" and count]
+    lines, eol = _header_lines(path, name)
+    notes += _unread_note(lines, path, eol, name)
     vertex = ply["vertex"].data
     seen: dict[str, str] = {}
     for n in vertex.dtype.names:
