@@ -108,6 +108,8 @@ def main() -> None:
     ap.add_argument("--trees", type=int, default=None, help="keep the forest's first TREES trees (E32: 32)")
     ap.add_argument("--channel-dropout", action="store_true",
                     help="fit the forest with the recipe config's single_return / intensity_drop (F', E', G')")
+    ap.add_argument("--class-draw", action="store_true",
+                    help="draw the forest's points class first, as the network's crops (EC, GC')")
     ap.add_argument("--network-no-intensity", action="store_true",
                     help="the network reads every tile without intensity, the forest with it (candidate I)")
     args = ap.parse_args()
@@ -128,7 +130,10 @@ def main() -> None:
                                        recipe.unlabelled_vegetation_hag) for rel in loco[c]["train_files"]]
             dropout = {"single_return": recipe.single_return, "intensity_drop": recipe.intensity_drop} \
                 if args.channel_dropout else None
-            forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout)
+            draw = {"power": recipe.centres_power, "weights": [rows[rel]["weight"] for rel in loco[c]["train_files"]]} \
+                if args.class_draw else None
+            forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, channel_dropout=dropout,
+                                draw=draw)
             if args.trees:
                 forest = forest.first_trees(args.trees)
             if args.network_no_intensity:

@@ -481,3 +481,49 @@ def test_network_without_intensity_hides_it_from_the_network_only(tiny_weights, 
                                atol=1e-6)
     np.testing.assert_allclose(run(dataclasses.replace(blind, weight=1.0)), run(forest_alone), atol=1e-6)
     assert not np.allclose(run(net_alone), run(net_alone, zero_intensity=True), atol=1e-3)  # intensity matters
+
+
+def test_the_even_draw_is_the_shipped_forests_draw(sample_features):
+    """``even_draw`` is the draw the shipped forest was fitted with: the same points, in the same order, from the
+    same seed (so E32 is unchanged by the class draw's arrival)."""
+    from fgcloud.training.forest import even_draw
+
+    x, y = sample_features
+    halves = [(x[: len(x) // 2], y[: len(y) // 2]), (x[len(x) // 2:], y[len(y) // 2:])]
+    rng, old = np.random.default_rng(0), []
+    for _, lab in halves:  # the loop fit_forest ran before session 21
+        ok = np.flatnonzero(lab >= 0)
+        old.append(rng.choice(ok, min(len(ok), 6_000 // 2), replace=False))
+    new = even_draw([lab for _, lab in halves], 6_000, np.random.default_rng(0))
+    assert all(np.array_equal(a, b) for a, b in zip(old, new, strict=True))
+
+
+def test_the_class_draw_gives_rare_classes_their_share_and_follows_the_file_weights():
+    """Class k gets round(P n_k^p / sum n^p) points, all of them when it has fewer; within a class a file's share
+    follows its weight; no point twice, no unlabelled point."""
+    from fgcloud.training.forest import class_draw
+
+    rng = np.random.default_rng(3)
+    la = rng.permutation(np.concatenate([np.zeros(90_000, np.int64), np.full(9_000, 1), np.full(100, 2),
+                                         np.full(500, -1)]))
+    lb = rng.permutation(np.concatenate([np.zeros(90_000, np.int64), np.full(1_000, 1)]))
+    takes = class_draw([la, lb], 20_000, np.random.default_rng(0), 0.5, [3.0, 1.0])
+    got = np.concatenate([la[takes[0]], lb[takes[1]]])
+    n = np.array([180_000, 10_000, 100], np.float64)
+    quota = np.round(20_000 * n ** 0.5 / (n ** 0.5).sum())
+    assert np.bincount(got, minlength=3).tolist() == [quota[0], quota[1], 100]  # class 2: all it has
+    assert (got >= 0).all() and all(len(np.unique(t)) == len(t) for t in takes)
+    zeros_a, zeros_b = (la[takes[0]] == 0).sum(), (lb[takes[1]] == 0).sum()
+    assert abs(zeros_a / (zeros_a + zeros_b) - 0.75) < 0.02  # same counts, weights 3:1
+    ones_a, ones_b = (la[takes[0]] == 1).sum(), (lb[takes[1]] == 1).sum()
+    assert abs(ones_a / (ones_a + ones_b) - 27 / 28) < 0.02  # 9,000 x 3 against 1,000 x 1
+
+
+def test_a_class_drawn_forest_says_so_and_refuses_a_wrong_weight_list(sample_features):
+    x, y = sample_features
+    f = fit_forest([(x, y)], tuple(DEFAULT_CLASS_MAP.names), "v2", points=5_000, params={"n_estimators": 2},
+                   draw={"power": 0.3, "weights": [1.0]})
+    assert f.meta["draw"] == {"centres": "class", "power": 0.3}
+    with pytest.raises(Exception, match="2 file weights for 1 files"):
+        fit_forest([(x, y)], tuple(DEFAULT_CLASS_MAP.names), "v2", points=5_000, params={"n_estimators": 2},
+                   draw={"power": 0.3, "weights": [1.0, 2.0]})

@@ -42,11 +42,48 @@ def file_features(path: str, source: str, class_map: ClassMap, model_cfg, ground
     return prepared.features, np.asarray(c.labels, np.int64)
 
 
+def even_draw(labels: list[np.ndarray], points: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """The shipped forest's draw: ``points`` labelled points spread evenly over the files (indices per file)."""
+    out = []
+    for lab in labels:
+        ok = np.flatnonzero(lab >= 0)
+        out.append(rng.choice(ok, min(len(ok), points // max(len(labels), 1)), replace=False))
+    return out
+
+
+def class_draw(labels: list[np.ndarray], points: int, rng: np.random.Generator, power: float,
+               file_weights: list[float]) -> list[np.ndarray]:
+    """Points drawn as the network's crop centres are (``training.data.CropSampler``, ``centres = "class"``):
+    class k gets ``round(points * n_k**power / sum_j n_j**power)`` of them (all where it has fewer), each of its
+    points with a probability proportional to its file's weight. Indices per file, sorted."""
+    n_classes = max((int(lab.max()) + 1 for lab in labels if len(lab)), default=0)
+    counts = np.zeros(n_classes, np.int64)
+    for lab in labels:
+        counts += np.bincount(lab[lab >= 0], minlength=n_classes)
+    present = np.flatnonzero(counts)
+    share = counts[present].astype(np.float64) ** power
+    quota = dict(zip(present.tolist(), np.round(points * share / share.sum()).astype(np.int64).tolist(), strict=True))
+    picked = [[] for _ in labels]
+    for k, want in quota.items():
+        where = [np.flatnonzero(lab == k) for lab in labels]
+        owner = np.concatenate([np.full(len(ix), f) for f, ix in enumerate(where)])
+        index = np.concatenate(where)
+        p = np.asarray(file_weights, np.float64)[owner]
+        take = rng.choice(len(index), min(want, len(index)), replace=False, p=p / p.sum())
+        for f in range(len(labels)):
+            picked[f].append(index[take[owner[take] == f]])
+    return [np.sort(np.concatenate(ix)) if ix else np.zeros(0, np.int64) for ix in picked]
+
+
 def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str, ...], feature_set: str,
                points: int = POINTS, seed: int = 0, params: dict | None = None, weight: float = WEIGHT,
-               meta: dict | None = None, gate: bool = False, channel_dropout: dict | None = None):
+               meta: dict | None = None, gate: bool = False, channel_dropout: dict | None = None,
+               draw: dict | None = None):
     """A ``Forest`` fitted on ``points`` labelled points drawn evenly from each (features, labels) pair; ``gate``:
     the agreement gate (``models.forest.gated_weight``; not the shipped recipe, docs/model-selection.md).
+
+    ``draw`` (``{"power": p, "weights": [one per sample]}``): the points drawn class first instead, as the
+    network's crops are (``class_draw``; candidate EC of docs/model-selection.md, not the shipped recipe).
 
     ``channel_dropout`` (``{"single_return": p, "intensity_drop": q}``, a training config's own values): each drawn
     point is made single-return with probability p (return ratio 1, number of returns 1/5) and, independently,
@@ -59,13 +96,15 @@ def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str,
     from fgcloud.models.forest import from_sklearn
 
     rng = np.random.default_rng(seed)
-    xs, ys = [], []
-    for features, labels in samples:
-        ok = np.flatnonzero(labels >= 0)
-        take = rng.choice(ok, min(len(ok), points // max(len(samples), 1)), replace=False)
-        xs.append(features[take])
-        ys.append(labels[take])
-    x, y = np.concatenate(xs), np.concatenate(ys)
+    labels = [lab for _, lab in samples]
+    if draw:
+        if len(draw["weights"]) != len(samples):
+            raise OptionError(f"class draw: {len(draw['weights'])} file weights for {len(samples)} files")
+        takes = class_draw(labels, points, rng, float(draw["power"]), draw["weights"])
+    else:
+        takes = even_draw(labels, points, rng)
+    x = np.concatenate([features[take] for (features, _), take in zip(samples, takes, strict=True)])
+    y = np.concatenate([lab[take] for lab, take in zip(labels, takes, strict=True)])
     if len(y) == 0:
         raise OptionError("no labelled point to fit the forest on")
     dropout = {k: float(v) for k, v in (channel_dropout or {}).items() if v}
@@ -73,7 +112,8 @@ def fit_forest(samples: list[tuple[np.ndarray, np.ndarray]], classes: tuple[str,
         x = drop_feature_channels(x, dropout, rng)
     rf = RandomForestClassifier(**{**PARAMS, **(params or {})}, n_jobs=-1).fit(x, y)
     info = {"params": {**PARAMS, **(params or {})}, "points": int(len(y)), "seed": seed,
-            **({"channel_dropout": dropout} if dropout else {}), **(meta or {})}
+            **({"channel_dropout": dropout} if dropout else {}),
+            **({"draw": {"centres": "class", "power": float(draw["power"])}} if draw else {}), **(meta or {})}
     return from_sklearn(rf, classes, feature_set, weight, info, gate)
 
 
@@ -100,11 +140,12 @@ def drop_feature_channels(x: np.ndarray, dropout: dict, rng: np.random.Generator
 
 
 def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callable[[str], None] | None = None,
-                  channel_dropout: bool = False, gate: bool = False) -> dict:
+                  channel_dropout: bool = False, gate: bool = False, class_draw: bool = False) -> dict:
     """Fit the forest on ``cfg``'s training files with the network of ``weights`` and write the checkpoint
     (the same network, the forest in its ``"forest"`` table) to ``out``, atomically. Returns a summary.
     ``channel_dropout``: with ``cfg``'s own ``single_return`` / ``intensity_drop`` (``fit_forest``); ``gate``: the
-    agreement gate on."""
+    agreement gate on; ``class_draw``: the points drawn class first with ``cfg``'s ``centres_power`` and file weights
+    (``class_draw``)."""
     import torch  # noqa: F401 - the checkpoint's tensors
 
     from fgcloud.io.writer import _umask, check_target
@@ -130,8 +171,9 @@ def attach_forest(cfg, weights: str, out: Path, force: bool = False, log: Callab
         if log:
             log(f"forest features: {Path(path).name} ({len(samples[-1][1]):,} points)")
     dropout = {"single_return": cfg.single_return, "intensity_drop": cfg.intensity_drop} if channel_dropout else None
+    draw = {"power": cfg.centres_power, "weights": [cfg.weights.get(p, 1.0) for p in cfg.train]} if class_draw else None
     forest = fit_forest(samples, tuple(class_map.names), model.cfg.feature_set, gate=gate, channel_dropout=dropout,
-                        meta={"trained_on": [str(Path(p).name) for p in cfg.train], "network": Path(weights).name})
+                        draw=draw, meta={"trained_on": [str(Path(p).name) for p in cfg.train], "network": Path(weights).name})
     seconds = time.perf_counter() - t0
     meta = {k: v for k, v in state.items() if k not in ("format", "model", "config", "class_map", "optimizer", "forest")
             and not k.startswith("_")}
