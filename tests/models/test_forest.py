@@ -143,13 +143,14 @@ def test_segment_blends_the_network_and_the_forest(tmp_path, tiny_weights, sampl
 def test_train_fits_a_forest_beside_a_network(tmp_path, tiny_weights):
     config = tmp_path / "c.toml"
     config.write_text(f'[data]\ntrain = [{{ path = "{SAMPLE}", source = "ign" }}]\n[model]\nname = "fgnet-v0"\n'
-                      '[train]\nepochs = 1\nout_dir = "run"\n')
+                      '[train]\nepochs = 1\nout_dir = "run"\nsingle_return = 0.3\nintensity_drop = 0.2\n')
     out = tmp_path / "with-forest.pt"
     res = runner.invoke(app, ["train", "--config", str(config), "--forest", str(tiny_weights), "-o", str(out)])
     assert res.exit_code == 0, (res.output, res.exception)
     state = read_checkpoint(out)
     forest = forest_of(state, str(out), tuple(DEFAULT_CLASS_MAP.names), "v2")
     assert forest.n_trees == 32 and forest.meta["points"] > 50_000
+    assert forest.meta["channel_dropout"] == {"single_return": 0.3, "intensity_drop": 0.2}  # the config's, as shipped
     assert all(torch.equal(a, b) for a, b in zip(state["model"].values(), read_checkpoint(tiny_weights)["model"].values(),
                                                   strict=True))
     again = runner.invoke(app, ["train", "--config", str(config), "--forest", str(tiny_weights), "-o", str(out)])

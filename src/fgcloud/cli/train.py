@@ -25,7 +25,9 @@ def train_cmd(
     device: Annotated[Device, typer.Option("--device", help="auto picks CUDA when available.")] = Device.auto,
     forest: Annotated[Optional[str], typer.Option("--forest", help="Fit only the forest that runs beside the network of "
                                                   "these weights (a file or a shipped name), on the config's training "
-                                                  "files; writes the network and its forest to -o.")] = None,
+                                                  "files, with the config's channel dropout (single_return, "
+                                                  "intensity_drop) as the shipped forest; writes the network and "
+                                                  "its forest to -o.")] = None,
     output: Annotated[Optional[Path], typer.Option("--output", "-o", help="With --forest: the checkpoint to write.")] = None,
     force: Force = False,
 ) -> None:
@@ -54,6 +56,7 @@ def train_cmd(
         from fgcloud.models.pretrained import resolve_weights
         from fgcloud.training.forest import attach_forest
 
-        attach_forest(cfg, resolve_weights(forest, "--forest"), output, force=force, log=say)
+        # the shipped forest's form since session 22 (docs/model-selection.md, "E′ again")
+        attach_forest(cfg, resolve_weights(forest, "--forest"), output, force=force, log=say, channel_dropout=True)
         return
     run_train(cfg, init=init, resume=resume, force=force, device=resolve_device(device.value), log=say)
