@@ -59,6 +59,8 @@ def sigterm_during(args: list, work: Path, delay: float = DELAY_S) -> tuple[int,
             _, err = proc.communicate(timeout=120)
         except subprocess.TimeoutExpired:
             pytest.fail("SIGTERM was ignored for 120 s")
+        if proc.returncode == 0:  # the signal came while the output was committed: too late to stop, by design
+            pytest.fail("the signal came during the commit (the run ended whole, exit 0): make the input larger")
         return proc.returncode, err, time.monotonic() - sent
     finally:
         if proc.poll() is None:
@@ -97,6 +99,8 @@ def test_sigterm_stops_filter_on_identical_points(tmp_path, stack, delay):
 @pytest.mark.parametrize("command", [["sample", "--ratio", "0.5"], ["sample", "--method", "fps", "--ratio", "0.1"],
                                      ["ground"]], ids=["ids", "fps", "ground"])
 def test_sigterm_stops_a_command_on_identical_points(tmp_path, stack, command):
+    if command == ["ground"]:  # 5 x 10^6 points: ground ends 1.3-1.5 s after its work folder, the signal landing
+        stack = identical_las(tmp_path / "stack.las", 15_000_000)  # in its commit (exit 0) one run in three
     check_stopped(tmp_path, [command[0], stack, *command[1:]])
 
 
