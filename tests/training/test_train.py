@@ -105,6 +105,40 @@ def test_decimated_crops_cover_a_wider_area_at_lower_density(tmp_path):
         load_config(write_config(tmp_path, extra="decimate = 2.0"))
 
 
+def test_density_thinning_reaches_sparse_surveys_on_small_files(tmp_path):
+    """The fraction draw keeps crop_points of a file smaller than crop_points / f, so a small dense tile was never
+    thinned below crop_points of its points; the density draw (D, docs/model-selection.md) thins it whole."""
+    from fgcloud.training.data import THIN_FLOOR, crop_indices
+
+    cloud = load_labelled(str(SAMPLE), DEFAULT_CLASS_MAP)  # a real 60,653-point IGN tile
+    density, n = cloud.stats["density"], len(cloud.block)
+    assert density > 5
+    rng = np.random.default_rng(0)
+    keep = 0.3 / density  # a 0.3 pt/m2 survey
+    fraction = crop_indices(cloud, 8192, rng, keep)
+    whole = crop_indices(cloud, 8192, rng, keep, whole=True)
+    assert len(fraction) == 8192  # 8192 / keep > n: the old draw keeps 8192 points, 14% of the file
+    assert len(whole) == max(THIN_FLOOR, round(keep * n)) < 0.05 * n
+    assert len(np.unique(cloud.block["index"][whole])) == len(whole)
+    assert len(crop_indices(cloud, 8192, rng, 1e-6, whole=True)) == THIN_FLOOR  # never an empty crop
+    assert len(crop_indices(cloud, 8192, rng, 1.0, whole=True)) == 8192  # unthinned crops as before
+    cfg = load_config(write_config(tmp_path, extra="decimate = 1.0\ndecimate_density_min = 0.1"))
+    keeps = np.array([crop_keep(cfg, rng, density) for _ in range(400)])
+    assert keeps.max() <= 1.0 and keeps.min() >= 0.1 / density * 0.999
+    assert (keeps * density < 0.5).mean() > 0.15  # log-uniform in [0.1, 40]: 27% below 0.5 pt/m2
+    assert 0.02 < (keeps == 1.0).mean() < 0.2  # densities drawn above the file's (~27 pt/m2) keep it whole
+    assert crop_keep(cfg, rng, None) == 1.0  # a file without a density is not thinned
+    for bad in ("decimate_density_min = 50.0", "decimate_density_min = -1.0",
+                "decimate_density_min = 0.1\ndecimate_density_max = 20000.0"):
+        with pytest.raises(OptionError, match="decimate_density"):
+            load_config(write_config(tmp_path, extra=bad))
+    # the training loop reads the file's density: a short run with the density draw on every crop
+    cfg_path = write_config(tmp_path, epochs=1, extra="decimate = 1.0\ndecimate_density_min = 0.1")
+    result = runner.invoke(app, ["train", "--config", str(cfg_path)])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "run" / "final.pt").exists()
+
+
 def test_fine_tune_to_other_class_count(tmp_path):
     from fgcloud.models.weights import save_checkpoint
 

@@ -36,6 +36,13 @@ class TrainConfig:
     #: f log-uniform in [decimate_min, 1], over an area 1/f times larger (same crop_points)
     decimate: float = 0.0
     decimate_min: float = 0.02
+    #: > 0: a thinned crop's *density* is drawn instead, log-uniform in [decimate_density_min,
+    #: decimate_density_max] points per m2 (f = that density / the file's, at most 1), and a file with
+    #: fewer than crop_points / f points is thinned whole to f (the crop then holds fewer points, at least
+    #: ``data.THIN_FLOOR``): the fraction draw cannot thin a small dense file below crop_points of its points,
+    #: so a recipe trained without sparse labelled surveys never saw one (docs/model-selection.md, "D")
+    decimate_density_min: float = 0.0
+    decimate_density_max: float = 40.0
     #: average the weights (and BatchNorm statistics) of the last this many epochs into swa.pt
     #: (0: off); the averaged model is validated like an epoch
     swa_epochs: int = 0
@@ -162,6 +169,10 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     if not (0 <= cfg.decimate <= 1 and 0 < cfg.decimate_min <= 1):
         raise OptionError(f"{path}: decimate must be in [0, 1] and decimate_min in (0, 1] "
                           f"(got {cfg.decimate}, {cfg.decimate_min})")
+    lo, hi = cfg.decimate_density_min, cfg.decimate_density_max
+    if not (lo == 0 or 0 < lo < hi <= 10_000):
+        raise OptionError(f"{path}: decimate_density_min must be 0 (off) or in (0, decimate_density_max), and "
+                          f"decimate_density_max at most 10000 points per m2 (got {lo}, {hi})")
     return cfg
 
 

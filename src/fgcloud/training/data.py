@@ -109,14 +109,22 @@ def load_labelled(path: str, class_map: ClassMap, label_fraction: float = 1.0, s
 
 
 
+#: the fewest points a crop thinned whole keeps (``crop_indices(..., whole=True)``)
+THIN_FLOOR = 512
+
+
 def crop_indices(cloud: LabelledCloud, n: int, rng: np.random.Generator, keep: float = 1.0,
-                 centre: int | None = None) -> np.ndarray:
+                 centre: int | None = None, whole: bool = False) -> np.ndarray:
     """Indices of the ``n / keep`` points nearest in xy to a centre point (``centre``, else a random
     labelled point; all points if fewer), of which a random ``n`` are kept when ``keep < 1`` (the same
-    place at a lower density). Sorted."""
+    place at a lower density). A file with fewer than ``n / keep`` points keeps ``n`` of them, a higher
+    density than ``keep`` asks for; with ``whole`` it keeps the fraction ``keep`` of them (at least
+    ``THIN_FLOOR``). Sorted."""
     m = min(len(cloud.block), math.ceil(n / keep))
     if len(cloud.block) <= m:
         sel = np.arange(len(cloud.block))
+        if whole and keep < 1.0:
+            n = min(n, max(THIN_FLOOR, round(keep * len(sel))))
     else:
         if centre is None:
             valid = np.flatnonzero(cloud.labels >= 0)
@@ -183,11 +191,15 @@ def drop_channels(block: np.ndarray, cfg: TrainConfig, rng: np.random.Generator)
 
 
 
-def crop_keep(cfg: TrainConfig, rng: np.random.Generator) -> float:
+def crop_keep(cfg: TrainConfig, rng: np.random.Generator, density: float | None = None) -> float:
     """The kept fraction of the next training crop: 1, or with probability ``cfg.decimate`` a
-    log-uniform draw in [decimate_min, 1]."""
+    log-uniform draw in [decimate_min, 1]; with ``decimate_density_min`` > 0, a density drawn log-uniform
+    in [decimate_density_min, decimate_density_max] over the file's ``density`` (points per m2), at most 1."""
     if cfg.decimate <= 0 or rng.random() >= cfg.decimate:
         return 1.0
+    if cfg.decimate_density_min > 0:
+        target = math.exp(rng.uniform(math.log(cfg.decimate_density_min), math.log(cfg.decimate_density_max)))
+        return float(min(1.0, target / density)) if density and density > 0 else 1.0
     return float(math.exp(rng.uniform(math.log(cfg.decimate_min), 0.0)))
 
 

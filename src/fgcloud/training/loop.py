@@ -211,7 +211,8 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
             for _ in range(cfg.batch_crops):
                 f, centre = sampler.draw(rng)
                 cloud = clouds[f]
-                sel = crop_indices(cloud, cfg.crop_points, rng, crop_keep(cfg, rng), centre)
+                sel = crop_indices(cloud, cfg.crop_points, rng, crop_keep(cfg, rng, cloud.stats.get("density")),
+                                   centre, whole=cfg.decimate_density_min > 0)
                 labels = cloud.labels[sel]
                 if (labels >= 0).sum() == 0:
                     continue
