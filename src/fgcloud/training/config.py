@@ -43,6 +43,9 @@ class TrainConfig:
     #: so a recipe trained without sparse labelled surveys never saw one (docs/model-selection.md, "D")
     decimate_density_min: float = 0.0
     decimate_density_max: float = 40.0
+    #: share of crops (of files whose source labels bridges) that get one deck of the training data pasted in,
+    #: with its surroundings (``training.paste``; feature set v3); 0: off
+    bridge_paste: float = 0.0
     #: average the weights (and BatchNorm statistics) of the last this many epochs into swa.pt
     #: (0: off); the averaged model is validated like an epoch
     swa_epochs: int = 0
@@ -169,6 +172,8 @@ def load_config(path: Path, overrides: dict | None = None) -> TrainConfig:
     if not (0 <= cfg.decimate <= 1 and 0 < cfg.decimate_min <= 1):
         raise OptionError(f"{path}: decimate must be in [0, 1] and decimate_min in (0, 1] "
                           f"(got {cfg.decimate}, {cfg.decimate_min})")
+    if not 0 <= cfg.bridge_paste <= 1:
+        raise OptionError(f"{path}: bridge_paste must be in [0, 1] (got {cfg.bridge_paste})")
     lo, hi = cfg.decimate_density_min, cfg.decimate_density_max
     if not (lo == 0 or 0 < lo < hi <= 10_000):
         raise OptionError(f"{path}: decimate_density_min must be 0 (off) or in (0, decimate_density_max), and "

@@ -16,6 +16,7 @@ from fgcloud.errors import InputError, OptionError
 from fgcloud.io import open_cloud
 from fgcloud.training.config import TrainConfig, checked_class_map
 from fgcloud.training.data import CropSampler, augment, crop_indices, crop_keep, drop_channels, load_labelled
+from fgcloud.training.paste import find_patches, paste
 
 
 class ProgressLog:
@@ -178,6 +179,11 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
     # the classes each source labels at all (the scene loss must not learn "absent" from silence)
     source_known = {c.source: np.isin(np.arange(len(class_map.names)),
                                       list(class_map.for_source(c.source).codes.values())) for c in clouds}
+    bridge = class_map.names.index("bridge") if "bridge" in class_map.names else -1
+    patches = find_patches(clouds, bridge) if cfg.bridge_paste > 0 and bridge >= 0 else []
+    if cfg.bridge_paste > 0:
+        log(f"bridge_paste {cfg.bridge_paste:g}: {len(patches)} decks ({sum(p.deck_points for p in patches):,} bridge "
+            f"points) in {len({p.file for p in patches})} files")
     class_w = None
     if cfg.class_weights == "sqrt_inv":
         freq = np.bincount(np.concatenate([c.labels[c.labels >= 0] for c in clouds]),
@@ -211,13 +217,19 @@ def train(cfg: TrainConfig, *, init: str | None = None, resume: bool = False, fo
             for _ in range(cfg.batch_crops):
                 f, centre = sampler.draw(rng)
                 cloud = clouds[f]
-                sel = crop_indices(cloud, cfg.crop_points, rng, crop_keep(cfg, rng, cloud.stats.get("density")),
-                                   centre, whole=cfg.decimate_density_min > 0)
+                keep = crop_keep(cfg, rng, cloud.stats.get("density"))
+                sel = crop_indices(cloud, cfg.crop_points, rng, keep, centre, whole=cfg.decimate_density_min > 0)
                 labels = cloud.labels[sel]
                 if (labels >= 0).sum() == 0:
                     continue
-                block = drop_channels(cloud.block[sel].copy(), cfg, rng)
-                block, hag = augment(block, cfg, rng, cloud.hag[sel] if cloud.hag is not None else None)
+                block, hag = cloud.block[sel].copy(), cloud.hag[sel] if cloud.hag is not None else None
+                if patches and hag is not None and source_known[cloud.source][bridge] \
+                        and rng.random() < cfg.bridge_paste:
+                    others = [p for p in patches if p.file != f] or patches
+                    block, labels, hag = paste(block, labels, hag, others[int(rng.integers(len(others)))], rng,
+                                               keep * float(cloud.stats.get("density") or 0.0), cloud.intensity_scale)
+                block = drop_channels(block, cfg, rng)
+                block, hag = augment(block, cfg, rng, hag)
                 crops.append(prepare(block, model.cfg.stages, model.cfg.k, model.cfg.ratio, labels,
                                      seed=int(rng.integers(1 << 31)), feature_set=model.cfg.feature_set,
                                      scale=cloud.intensity_scale, hag=hag))
