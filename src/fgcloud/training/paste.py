@@ -8,7 +8,7 @@ under and around it: water, ground, the banks) taken from another place of the t
 - ``find_patches``: a deck is a connected set of bridge points (8-connected cells of ``deck_cell``); its patch is
   every point within ``MARGIN`` m of the deck's box, with xy about the deck's centre, z about the patch's median
   DTM height, and each point's height above its file's DTM (``hag``) as it was. SMRF's DTM passes over most decks
-  (the 0.3 pt/m2 IGN decks stand a median 0.15 m above it, the water under them below it): the pasted points keep
+  (on six of the seven training files with bridges, the decks' median height above it is 0.02-0.60 m; NRW's 2.82 m): the pasted points keep
   those heights, which is what the DTM gives a real bridge at inference.
 - ``paste``: the patch is turned by a random angle about z, placed on a random labelled point of the crop, set
   on the crop's DTM there (z = the crop's DTM at that point + the patch's z), thinned to the crop's
