@@ -7,13 +7,14 @@ under and around it: water, ground, the banks) taken from another place of the t
 
 - ``find_patches``: a deck is a connected set of bridge points (8-connected cells of ``deck_cell``); its patch is
   every point within ``MARGIN`` m of the deck's box, with xy about the deck's centre, z about the patch's median
-  DTM height, and each point's height above its file's DTM (``hag``) as it was. SMRF's DTM passes over most decks
-  (on six of the seven training files with bridges, the decks' median height above it is 0.02-0.60 m; NRW's 2.82 m): the pasted points keep
-  those heights, which is what the DTM gives a real bridge at inference.
+  DTM height, and each point's height above its file's DTM (``hag``) as it was. SMRF's DTM passes over most
+  decks (on six of the seven training files with bridges, the decks' median height above it is 0.02-0.60 m;
+  NRW's 2.82 m): the pasted points keep those heights, which is what the DTM gives a real bridge at inference.
 - ``paste``: the patch is turned by a random angle about z, placed on a random labelled point of the crop, set
-  on the crop's DTM there (z = the crop's DTM at that point + the patch's z), thinned to the crop's
-  density when it is denser, cut to the crop's box; the crop's points in the patch's cells (``deck_cell`` of the crop's density) are removed. Its
-  intensities are scaled to the crop's file (the ratio of the two files' ``intensity_scale``).
+  on the crop's DTM there (z = the crop's DTM at that point + the patch's z), thinned to the crop's density when
+  it is denser, cut to the crop's box; the crop's points in the patch's cells (``deck_cell`` of the crop's
+  density) are removed. Its intensities are scaled to the crop's file (the ratio of the two files'
+  ``intensity_scale``).
 
 Only crops of files whose source labels bridges receive a deck (a source that does not label them would teach
 nothing about the deck and hide what it covers), and only with the height above the DTM (feature set v3).
@@ -86,8 +87,8 @@ def find_patches(clouds, bridge: int) -> list[Patch]:
             block["y"] -= 0.5 * (my.min() + my.max())
             hag = np.asarray(c.hag[inside]).copy()
             block["z"] -= np.median(block["z"] - hag)
-            out.append(Patch(f, bridge, block, c.labels[inside].copy(), hag, len(mine), float(c.stats.get("density") or 0.0),
-                             float(c.intensity_scale)))
+            out.append(Patch(f, bridge, block, c.labels[inside].copy(), hag, len(mine),
+                             float(c.stats.get("density") or 0.0), float(c.intensity_scale)))
     return out
 
 
