@@ -40,6 +40,9 @@ def evaluate_cmd(
         "--protocol", help="Score as a benchmark does (files from fgcloud convert; docs/datasets.md): its classes "
         "and metrics, e.g. semantickitti: mIoU over the 19 classes, 0 ignored.")] = None,
     bridges: Annotated[bool, typer.Option("--bridges", help="Score with segment --bridges' deck rule applied.")] = False,
+    fallback: Annotated[bool, typer.Option("--fallback/--no-fallback", help="Score the labels segment writes: "
+                                           "made again when the collapse guard finds them implausible (default), "
+                                           "or the first labels.")] = True,
     tile_points: TilePoints = 500_000,
     bounds: BoundsOpt = None,
     polygon: PolygonOpt = None,
@@ -83,7 +86,8 @@ def evaluate_cmd(
         if crop is not None:
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
-                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest, bridges=bridges)
+                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest, bridges=bridges,
+                              fallback=fallback)
         if res["points"]:
             warn(clouds, "evaluate")
     res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,

@@ -61,6 +61,10 @@ def segment_cmd(
     strict: Annotated[bool, typer.Option("--strict", help="Implausible labels (one class nearly everywhere, or labels "
                                          "against the DTM: see docs/model.md) are an error, exit 3, nothing written; "
                                          "without it, a warning.")] = False,
+    fallback: Annotated[bool, typer.Option("--fallback/--no-fallback", help="Labels the collapse guard finds "
+                                           "implausible are made again, with the network reading no intensity, "
+                                           "then by the forest alone; the first the guard passes are kept, with a "
+                                           "warning (checkpoints with a forest: the default).")] = True,
 ) -> None:
     """Semantic segmentation with FG-Net, streamed in tiles; labels written back, every attribute kept.
 

@@ -55,11 +55,14 @@ class ScoreReport(StageReport):
     cm: np.ndarray | None = None  # (n, n) int64, the file's confusion matrix
     names: tuple[str, ...] = field(default_factory=tuple)
     bridges: dict | None = None  # the deck rule's figures (None: not asked for)
+    fallback: dict | None = None  # what inference.fallback did when the first labels failed the guard
 
     def stage_dict(self) -> dict:
         out = {"file": self.file, "source": self.source, "density": self.density, **scores(self.cm, self.names)}
         if self.bridges is not None:
             out["bridges"] = self.bridges
+        if self.fallback is not None:
+            out["fallback"] = self.fallback
         return out
 
 
@@ -74,9 +77,10 @@ class ScoreStage(Stage):
     name = "evaluate"
 
     def __init__(self, predictor: Predictor, source: str = "asprs", *, halo: float = 10.0, workers: int = 1,
-                 bridges: bool = False) -> None:
+                 bridges: bool = False, fallback: bool = True) -> None:
         self.predictor = predictor
         self.bridges = bridges
+        self.fallback = fallback  # as segment: implausible labels made again (inference.fallback)
         self.halo_m = halo
         self.workers = workers
         names = tuple(predictor.class_map.names)
@@ -99,10 +103,16 @@ class ScoreStage(Stage):
         # one byte a point, on disk in the run's work folder: a file larger than memory is scored too
         dtype = np.uint8 if n < 255 else np.uint16
         self.unpredicted = np.iinfo(dtype).max
-        self.pred = ctx.columns.add("evaluate_pred", dtype, fill=self.unpredicted)
-        for index, probs in predict_tiles(self.predictor, ctx.tiled.tiles, workers=self.workers):
-            scatter(index, (self.pred, probs.argmax(axis=1)))
-            ctx.columns.release()
+        def label(suffix: str):
+            pred = ctx.columns.add(f"evaluate_pred{suffix}", dtype, fill=self.unpredicted)
+            for index, probs in predict_tiles(self.predictor, ctx.tiled.tiles, workers=self.workers):
+                scatter(index, (pred, probs.argmax(axis=1)))
+                ctx.columns.release()
+            return pred
+
+        from fgcloud.inference.fallback import label_with_fallback
+
+        self.pred, self.rep.fallback = label_with_fallback(self.predictor, label, self.fallback)
         if self.bridges:  # as segment --bridges writes them
             from fgcloud.inference.bridges import mark_bridges
 
@@ -122,13 +132,14 @@ class ScoreStage(Stage):
 
 def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground: dict | None = None,
                     tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1,
-                    forest=None, bridges: bool = False) -> dict:
+                    forest=None, bridges: bool = False, fallback: bool = True) -> dict:
     """Scores of ``model`` on labelled ``clouds`` (each file on its own): pooled over all files, and
     per file (``files``: each file's scores over the classes it has).
 
     ``sources`` names each file's class codes (``fgcloud.classes.SOURCE_CODES``; default asprs);
     ``ground`` the model's SMRF parameters (feature sets with the height above the DTM); ``forest`` the
-    checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does. Each file is a run of
+    checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does; ``fallback``: labels
+    the collapse guard finds implausible are made again, as ``segment`` makes them. Each file is a run of
     ``ScoreStage`` over the runner, with no point output.
     """
     n = len(class_map.names)
@@ -136,7 +147,8 @@ def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground:
     predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest)
     files = []
     for i, cloud in enumerate(clouds):
-        stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers, bridges=bridges)
+        stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers, bridges=bridges,
+                           fallback=fallback)
         run_stage(stage, [cloud], None, PipelineOptions(tile_points=tile_points))
         cm += stage.rep.cm
         files.append(stage.rep.stage_dict())

@@ -61,6 +61,9 @@ class Predictor:
     forest: object | None = None
     #: (points, the forest's share) of each tile the agreement gate weighed (``forest.gate``), for the report
     gate_weights: list = field(default_factory=list)
+    #: when set (``inference.plausibility.Tally``), every tile's labels and evidence are counted as it runs, for
+    #: the collapse guard's fallback (``inference.fallback``)
+    tally: object | None = None
 
     def attach(self, tiled, progress=None) -> float:
         """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
@@ -109,6 +112,10 @@ class Predictor:
             hag = self.dtm.height(block["x"], block["y"], block["z"])
         prepared = prepare(block, cfg.stages, cfg.k, cfg.ratio, seed=self.seed, feature_set=cfg.feature_set,
                            scale=self.intensity_scale, hag=hag)
+        if self.tally is not None and hag is not None:
+            from fgcloud.ground.stage import last_return
+
+            prepared.core_evidence = (hag[: len(core)], last_return(core))
         self.timings["prepare"] += time.perf_counter() - t
         if self.forest is not None:  # here, in the preparing thread: beside the network's run of the tile before
             t = time.perf_counter()
@@ -137,7 +144,14 @@ class Predictor:
         return self.forest is not None and self.forest.weight >= 1.0
 
     def _blend(self, probs: np.ndarray, prepared: Prepared) -> np.ndarray:
-        """The network's probabilities, averaged with the forest's when there is one."""
+        """The network's probabilities, averaged with the forest's when there is one (and counted by ``tally``)."""
+        out = self._mix(probs, prepared)
+        evidence = getattr(prepared, "core_evidence", None)
+        if self.tally is not None and evidence is not None:
+            self.tally.add(out.argmax(axis=1), evidence[0][: len(out)], evidence[1][: len(out)])
+        return out
+
+    def _mix(self, probs: np.ndarray, prepared: Prepared) -> np.ndarray:
         fp = getattr(prepared, "forest_probs", None)
         if fp is None or self.forest is None:
             return probs

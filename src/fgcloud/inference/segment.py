@@ -93,6 +93,8 @@ class SegmentRun:
     strict: bool = False
     #: bridge decks among the points called building (``inference.bridges``)
     bridges: bool = False
+    #: labels the collapse guard finds implausible are made again down ``inference.fallback.LADDER``
+    fallback: bool = True
 
     def __post_init__(self) -> None:
         if self.write not in values(WriteMode):
@@ -124,6 +126,7 @@ class SegmentReport(StageReport):
     added_dims: list = field(default_factory=list)
     domain: dict = field(default_factory=dict)  # what the input looks like to the model (domain_check)
     plausibility: dict = field(default_factory=dict)  # the collapse guard's figures (inference.plausibility)
+    fallback: dict | None = None  # what inference.fallback did when the first labels failed the guard
     forest: dict | None = None  # the checkpoint's forest as run: trees and its share (None: the network alone)
     bridges: dict | None = None  # the deck rule's figures (None: not asked for)
 
@@ -133,6 +136,7 @@ class SegmentReport(StageReport):
                 "weights": weights_record(self.weights), "tile_points": self.tile_points, "halo": self.halo,
                 "class_counts": self.class_counts, "autocast_fallbacks": self.autocast_fallbacks,
                 "added_dims": self.added_dims, "domain": self.domain, "plausibility": self.plausibility,
+                "fallback": self.fallback,
                 "forest": self.forest, "bridges": self.bridges,
                 "timings_s": self.timings, "seconds_per_1e5": per_1e5(self.timings, self.points)}
 
@@ -306,21 +310,34 @@ class SegmentStage(Stage):
         n = tiled.n_points
         self.rep.points, self.rep.tiles = n, len(tiled.tiles)
         cols = ctx.columns
-        self.pred = cols.add("segment_pred", np.uint8)
-        self.conf = cols.add("segment_conf", np.float32)
-        self.prob_cols = [cols.add(f"segment_p{i}", np.float16) for i in range(len(cmap.names))] \
-            if run.probabilities else []
-        self.code = cols.add("segment_code", np.uint8)
         t = time.perf_counter()
         predictor.timings.update(prepare=0.0, network=0.0, forest=0.0, autocast_fallbacks=0)
         predictor.gate_weights.clear()  # a predictor run again (benchmarks) reports this run's tiles only
         progress = ctx.progress
-        for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
-                                          on_tile=(lambda tile: progress("network", tile.n_core)) if progress else None):
-            cls = probs.argmax(axis=1)
-            scatter(index, (self.pred, cls), (self.conf, probs.max(axis=1)), (self.code, cmap.to_asprs(cls)),
-                    *((c, probs[:, i]) for i, c in enumerate(self.prob_cols)))
-            cols.release()
+
+        def label(suffix: str):
+            """One pass over the tiles into columns named with ``suffix`` (the fallback's passes: not in the
+            progress bar)."""
+            pred = cols.add(f"segment_pred{suffix}", np.uint8)
+            conf = cols.add(f"segment_conf{suffix}", np.float32)
+            prob_cols = [cols.add(f"segment_p{i}{suffix}", np.float16) for i in range(len(cmap.names))] \
+                if run.probabilities else []
+            code = cols.add(f"segment_code{suffix}", np.uint8)
+            on_tile = (lambda tile: progress("network", tile.n_core)) if progress and not suffix else None
+            for index, probs in predict_tiles(predictor, tiled.tiles, workers=run.workers, prefetch=run.prefetch,
+                                              on_tile=on_tile):
+                cls = probs.argmax(axis=1)
+                scatter(index, (pred, cls), (conf, probs.max(axis=1)), (code, cmap.to_asprs(cls)),
+                        *((c, probs[:, i]) for i, c in enumerate(prob_cols)))
+                cols.release()
+            return pred, conf, prob_cols, code
+
+        from fgcloud.inference.fallback import label_with_fallback, warning_of
+
+        (self.pred, self.conf, self.prob_cols, self.code), self.rep.fallback = label_with_fallback(
+            predictor, label, run.fallback)
+        if warning_of(self.rep.fallback):
+            tiled.clouds[0].warnings.append(f"{', '.join(c.name for c in tiled.clouds)}: {warning_of(self.rep.fallback)}")
         self.timings["segment"] = time.perf_counter() - t
         self.timings["prepare"] = predictor.timings["prepare"]
         self.timings["network"] = predictor.timings["network"]

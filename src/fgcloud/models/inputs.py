@@ -237,6 +237,9 @@ class Prepared:
     radius_points: list[np.ndarray] | None = None
     #: the checkpoint forest's class probabilities of the tile's core points (``Predictor.prepare_tile``)
     forest_probs: np.ndarray | None = None
+    #: the core points' height above the DTM and whether each is a last return, when ``Predictor.tally`` counts
+    #: the collapse guard's evidence as the tiles run (``inference.fallback``)
+    core_evidence: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n_points(self) -> int:

@@ -1,0 +1,78 @@
+"""When the collapse guard finds a file's labels implausible, label it again (docs/model-selection.md, "P").
+
+The guard (``inference.plausibility``) compares the labels with the cloud's own evidence (its DTM, its returns).
+With a checkpoint that holds a forest and reads the DTM (the shipped default), the first pass over the tiles
+tallies that evidence as it goes (``Predictor.tally``: no extra pass). When the labels fail, the file is labelled
+again down a fixed ladder, and the first labels the guard passes are kept:
+
+1. the network reading no intensity, the forest as before (``Forest.network_without``): a sensor whose
+   intensities are unlike any in training (IGN's dense tiles: vegetation as bright as ground; a network that
+   never saw France called it roof, and read without intensity scored 0.82 where it scored 0.48);
+2. the forest alone (its weight 1: the network is not run).
+
+When none passes, the first labels stay and the guard warns as before. Only a file that fails pays for the
+extra passes. The ladder reads no label and no file name, only the guard's verdicts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+from typing import TypeVar
+
+T = TypeVar("T")
+
+#: what each rung changes in the checkpoint's forest (``models.forest.Forest``), in order
+LADDER: tuple[tuple[str, Callable], ...] = (
+    ("the network without intensity", lambda f: replace(f, network_without=("intensity",))),
+    ("the forest alone", lambda f: replace(f, weight=1.0)),
+)
+
+
+def can_fall_back(predictor) -> bool:
+    """The ladder needs a forest and the model's DTM (the guard's evidence, tallied as the tiles run)."""
+    return predictor.forest is not None and predictor.dtm is not None
+
+
+def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = True) -> tuple[T, dict | None]:
+    """``label(suffix)`` runs the tiles through ``predictor`` and returns what it wrote (columns named with
+    ``suffix``: "" the first time). Returns what to keep and, when the first labels failed the guard, what the
+    ladder did: ``{"failed": [...], "tried": [{"labels", "plausible", "failed"}, ...], "kept": name or None}``
+    (None: the first labels stay)."""
+    from fgcloud.inference.plausibility import Tally, judge
+
+    if not (enabled and can_fall_back(predictor)):
+        return label(""), None
+    names = tuple(predictor.class_map.names)
+    predictor.tally = tally = Tally(names)
+    try:
+        first = label("")
+    finally:
+        predictor.tally = None
+    verdict = judge(tally)
+    if verdict["plausible"]:
+        return first, None
+    report: dict = {"failed": verdict["failed"], "tried": [], "kept": None}
+    original = predictor.forest
+    try:
+        for i, (name, change) in enumerate(LADDER):
+            predictor.forest = change(original)
+            predictor.tally = tally = Tally(names)
+            out = label(f"_fallback{i + 1}")
+            v = judge(tally)
+            report["tried"].append({"labels": name, "plausible": v["plausible"], "failed": v["failed"]})
+            if v["plausible"]:
+                report["kept"] = name
+                return out, report
+    finally:
+        predictor.forest = original
+        predictor.tally = None
+    return first, report
+
+
+def warning_of(report: dict | None) -> str | None:
+    """One line for stderr when the ladder kept other labels than the first."""
+    if not report or report["kept"] is None:
+        return None
+    return (f"labelled again with {report['kept']}, which the collapse guard passes; the first labels were "
+            f"implausible ({report['failed'][0]}; --no-fallback keeps them)")

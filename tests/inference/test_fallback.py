@@ -1,0 +1,106 @@
+"""The collapse guard's fallback (``inference.fallback``): a file whose labels fail the guard is labelled again,
+the network without intensity first, then the forest alone, and the first labels the guard passes are written.
+
+The broken networks are the shipped default's, changed: its stem's intensity weights x50 (a network that
+misreads a sensor's intensity: what the FR fold's network did on IGN's dense tiles, docs/model-selection.md,
+"France's second cause"), or every head's building bias +30 (a network that writes building everywhere)."""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgcloud.cli.main import app
+from fgcloud.models.pretrained import resolve_weights
+from tests.conftest import SAMPLE, mutated_checkpoint
+
+runner = CliRunner()
+
+
+def intensity_misread(state) -> None:
+    state["model"]["stem.0.weight"][:, 0] *= 50
+
+
+def building_everywhere(state) -> None:
+    for k in state["model"]:
+        if k.startswith("heads.") and k.endswith(".bias"):
+            state["model"][k][2] += 30
+
+
+@pytest.fixture(scope="module")
+def broken(tmp_path_factory):
+    d = tmp_path_factory.mktemp("broken")
+    src = resolve_weights("fgnet-v0-multi-rf")
+    out = {"intensity": mutated_checkpoint(src, d / "intensity.pt", intensity_misread),
+           "building": mutated_checkpoint(src, d / "building.pt", building_everywhere)}
+
+    def without_intensity(state) -> None:  # what the ladder's first rung runs, as a checkpoint
+        intensity_misread(state)
+        state["forest"]["network_without"] = ["intensity"]
+
+    out["intensity_noint"] = mutated_checkpoint(src, d / "intensity_noint.pt", without_intensity)
+    return out
+
+
+def segment(tmp_path, name, weights, *extra):
+    out, rep = tmp_path / f"{name}.laz", tmp_path / f"{name}.json"
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "-w", str(weights), "--report", str(rep),
+                              *extra])
+    assert res.exit_code == 0, res.output
+    return laspy.read(out), json.loads(rep.read_text()), res.stderr
+
+
+def test_a_network_that_misreads_intensity_is_run_without_it(tmp_path, broken):
+    las, rep, err = segment(tmp_path, "fallback", broken["intensity"])
+    fb = rep["fallback"]
+    assert fb["kept"] == "the network without intensity" and len(fb["tried"]) == 1 and fb["tried"][0]["plausible"]
+    assert any("labelled vegetation" in f for f in fb["failed"]), fb  # the first labels: 98% vegetation
+    assert rep["plausibility"]["plausible"]  # the guard's verdict is on the labels written
+    lines = [x for x in err.splitlines() if "labelled again with the network without intensity" in x]
+    assert len(lines) == 1 and SAMPLE.name in lines[0], err
+    assert any("the first labels were implausible (98" in w for w in rep["warnings"]), rep["warnings"]
+    assert "implausible labels" not in err
+    # what is written is exactly what that rung gives, and nothing else of the file changed
+    same, _, _ = segment(tmp_path, "rung", broken["intensity_noint"], "--no-fallback")
+    assert np.array_equal(las.classification, same.classification)
+    src = laspy.read(SAMPLE)
+    assert np.array_equal(las.points.array[["X", "Y", "Z", "intensity"]], src.points.array[["X", "Y", "Z", "intensity"]])
+    # --no-fallback keeps the first labels, with the guard's warning, and --strict refuses them
+    first, rep0, err0 = segment(tmp_path, "first", broken["intensity"], "--no-fallback")
+    assert rep0["fallback"] is None and not rep0["plausibility"]["plausible"] and "implausible labels" in err0
+    assert (first.classification != las.classification).mean() > 0.3
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "s.laz"), "-w", str(broken["intensity"]),
+                              "--strict", "--no-fallback"])
+    assert res.exit_code == 3 and not (tmp_path / "s.laz").exists()
+    # with the fallback, --strict passes: the labels written are plausible
+    res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(tmp_path / "s.laz"), "-w", str(broken["intensity"]),
+                              "--strict"])
+    assert res.exit_code == 0, res.output
+
+
+def test_the_forest_alone_when_the_network_fails_either_way(tmp_path, broken):
+    las, rep, err = segment(tmp_path, "forest", broken["building"])
+    fb = rep["fallback"]
+    assert [t["labels"] for t in fb["tried"]] == ["the network without intensity", "the forest alone"]
+    assert [t["plausible"] for t in fb["tried"]] == [False, True] and fb["kept"] == "the forest alone"
+    alone, _, _ = segment(tmp_path, "alone", broken["building"], "--forest-weight", "1", "--no-fallback")
+    assert np.array_equal(las.classification, alone.classification)
+    # evaluate scores the labels segment writes (and the first ones with --no-fallback)
+    scored = {}
+    for flag in ("--fallback", "--no-fallback"):
+        res = runner.invoke(app, ["evaluate", str(SAMPLE), "-w", str(broken["building"]), "--source", "ign", "--json",
+                                  flag])
+        assert res.exit_code == 0, res.output
+        scored[flag] = json.loads(res.stdout)
+    assert scored["--fallback"]["files"][0]["fallback"]["kept"] == "the forest alone"
+    assert "fallback" not in scored["--no-fallback"]["files"][0]
+    assert scored["--fallback"]["miou"] > scored["--no-fallback"]["miou"] + 0.3
+
+
+def test_plausible_labels_are_not_run_again(tmp_path):
+    _, rep, err = segment(tmp_path, "default", "fgnet-v0-multi-rf")
+    assert rep["fallback"] is None and rep["plausibility"]["plausible"] and "labelled again" not in err
