@@ -97,7 +97,7 @@ REPORT_KEYS = {
                "plateau_cells", "density_per_m2", "config", "run", "timings", "inputs", "outputs", "added_dims",
                "warnings"],
     "segment": ["points", "tiles", "device", "backend", "threads", "weights", "tile_points", "halo", "class_counts",
-                "autocast_fallbacks", "added_dims", "domain", "plausibility", "forest", "bridges", "timings_s", "seconds_per_1e5",
+                "autocast_fallbacks", "added_dims", "domain", "plausibility", "fallback", "forest", "bridges", "timings_s", "seconds_per_1e5",
                 "warnings", "inputs", "outputs"],
     "translate": ["points_in", "points_out", "config", "crs", "timings_s", "inputs", "outputs", "warnings"],
 }
