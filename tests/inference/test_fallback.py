@@ -104,3 +104,32 @@ def test_the_forest_alone_when_the_network_fails_either_way(tmp_path, broken):
 def test_plausible_labels_are_not_run_again(tmp_path):
     _, rep, err = segment(tmp_path, "default", "fgnet-v0-multi-rf")
     assert rep["fallback"] is None and rep["plausibility"]["plausible"] and "labelled again" not in err
+
+
+def test_the_ladder_runs_only_what_would_change_the_labels(broken):
+    from dataclasses import replace
+
+    from fgcloud.inference.fallback import can_fall_back, label_with_fallback
+    from fgcloud.inference.predict import Predictor
+    from fgcloud.models.forest import forest_of
+    from fgcloud.models.weights import load_model
+
+    model, cmap, state = load_model(broken["building"])
+    forest = forest_of(state, "w", tuple(cmap.names), model.cfg.feature_set)
+    p = Predictor(model, cmap, forest=forest, dtm=object())
+    assert can_fall_back(p)
+    assert not can_fall_back(replace(p, forest=replace(forest, weight=1.0)))  # --forest-weight 1: the last rung
+    assert not can_fall_back(replace(p, forest=None)) and not can_fall_back(replace(p, dtm=None))
+    # a forest whose network already reads no intensity goes straight to the forest alone
+    seen = []
+
+    def label(suffix):  # every pass "writes" building everywhere: the guard fails each
+        seen.append((suffix, p.forest.network_without, p.forest.weight))
+        p.tally.add(np.full(100, 2), np.r_[np.zeros(50), np.full(50, 5.0)], np.ones(100, bool))
+        return suffix
+
+    p.forest = replace(forest, network_without=("intensity",))
+    kept, report = label_with_fallback(p, label)
+    assert [s for s, _, _ in seen] == ["", "_fallback2"] and seen[1][2] == 1.0
+    assert kept == "" and report["kept"] is None and [t["labels"] for t in report["tried"]] == ["the forest alone"]
+    assert p.tally is None and p.forest.weight == forest.weight  # the predictor is left as it was

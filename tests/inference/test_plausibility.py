@@ -93,3 +93,4 @@ def test_no_false_alarm_on_normal_files_with_the_default(rel, tmp_path):
 
     rep = run_segment([open_cloud(shared(rel))], str(tmp_path / "o.las"), SegmentRun(device="cpu"))
     assert rep.plausibility["plausible"], rep.plausibility["failed"]
+    assert rep.fallback is None  # the first labels passed: nothing was run again

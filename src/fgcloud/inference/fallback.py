@@ -22,16 +22,19 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-#: what each rung changes in the checkpoint's forest (``models.forest.Forest``), in order
-LADDER: tuple[tuple[str, Callable], ...] = (
-    ("the network without intensity", lambda f: replace(f, network_without=("intensity",))),
-    ("the forest alone", lambda f: replace(f, weight=1.0)),
+#: each rung: its name, what it changes in the checkpoint's forest (``models.forest.Forest``), and whether it
+#: would change anything (a forest whose network already reads no intensity skips the first rung)
+LADDER: tuple[tuple[str, Callable, Callable], ...] = (
+    ("the network without intensity", lambda f: replace(f, network_without=("intensity",)),
+     lambda f: "intensity" not in f.network_without),
+    ("the forest alone", lambda f: replace(f, weight=1.0), lambda f: True),
 )
 
 
 def can_fall_back(predictor) -> bool:
-    """The ladder needs a forest and the model's DTM (the guard's evidence, tallied as the tiles run)."""
-    return predictor.forest is not None and predictor.dtm is not None
+    """The ladder needs a forest beside a network that runs (``--forest-weight 1`` is the ladder's last rung
+    already) and the model's DTM (the guard's evidence, tallied as the tiles run)."""
+    return predictor.forest is not None and not predictor.forest_alone and predictor.dtm is not None
 
 
 def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = True) -> tuple[T, dict | None]:
@@ -55,7 +58,9 @@ def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = Tr
     report: dict = {"failed": verdict["failed"], "tried": [], "kept": None}
     original = predictor.forest
     try:
-        for i, (name, change) in enumerate(LADDER):
+        for i, (name, change, applies) in enumerate(LADDER):
+            if not applies(original):
+                continue
             predictor.forest = change(original)
             predictor.tally = tally = Tally(names)
             out = label(f"_fallback{i + 1}")
