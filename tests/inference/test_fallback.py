@@ -61,8 +61,8 @@ def test_a_network_that_misreads_intensity_is_run_without_it(tmp_path, broken):
     assert any("labelled vegetation" in f for f in fb["failed"]), fb  # the first labels: 98% vegetation
     assert rep["plausibility"]["plausible"]  # the guard's verdict is on the labels written
     lines = [x for x in err.splitlines() if "labelled again with the network without intensity" in x]
-    assert len(lines) == 1 and SAMPLE.name in lines[0], err
-    assert any("the first labels were implausible (98" in w for w in rep["warnings"]), rep["warnings"]
+    assert len(lines) == 1 and SAMPLE.name in lines[0] and "--no-fallback keeps the first labels" in lines[0], err
+    assert any("the collapse guard failed the first labels: 98" in w for w in rep["warnings"]), rep["warnings"]
     assert "implausible labels" not in err
     # what is written is exactly what that rung gives, and nothing else of the file changed
     same, _, _ = segment(tmp_path, "rung", broken["intensity_noint"], "--no-fallback")
@@ -96,6 +96,7 @@ def test_the_forest_alone_when_the_network_fails_either_way(tmp_path, broken):
                                   flag])
         assert res.exit_code == 0, res.output
         scored[flag] = json.loads(res.stdout)
+        assert ("labelled again with the forest alone" in res.stderr) == (flag == "--fallback"), res.stderr
     assert scored["--fallback"]["files"][0]["fallback"]["kept"] == "the forest alone"
     assert "fallback" not in scored["--no-fallback"]["files"][0]
     assert scored["--fallback"]["miou"] > scored["--no-fallback"]["miou"] + 0.3

@@ -110,9 +110,11 @@ class ScoreStage(Stage):
                 ctx.columns.release()
             return pred
 
-        from fgcloud.inference.fallback import label_with_fallback
+        from fgcloud.inference.fallback import label_with_fallback, warning_of
 
         self.pred, self.rep.fallback = label_with_fallback(self.predictor, label, self.fallback)
+        if warning_of(self.rep.fallback):  # on stderr, as segment says it: the scores are of those labels
+            ctx.tiled.clouds[0].warnings.append(f"{self.rep.file}: {warning_of(self.rep.fallback)}")
         if self.bridges:  # as segment --bridges writes them
             from fgcloud.inference.bridges import mark_bridges
 

@@ -10,8 +10,11 @@ again down a fixed ladder, and the first labels the guard passes are kept:
    never saw France called it roof, and read without intensity scored 0.82 where it scored 0.48);
 2. the forest alone (its weight 1: the network is not run).
 
-When none passes, the first labels stay and the guard warns as before. Only a file that fails pays for the
-extra passes. The ladder reads no label and no file name, only the guard's verdicts.
+When none passes, the first labels stay and the guard warns as before; a rung that fails with an input error
+(a network whose output is not finite) counts as failed. Only a file that fails pays for the extra passes. The
+ladder reads no label and no file name, only the guard's verdicts. The verdict is taken before ``--bridges``'
+deck rule (which only turns building into bridge); the report's ``plausibility`` is the guard's on what is
+written.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = Tr
     ``suffix``: "" the first time). Returns what to keep and, when the first labels failed the guard, what the
     ladder did: ``{"failed": [...], "tried": [{"labels", "plausible", "failed"}, ...], "kept": name or None}``
     (None: the first labels stay)."""
+    from fgcloud.errors import InputError
     from fgcloud.inference.plausibility import Tally, judge
 
     if not (enabled and can_fall_back(predictor)):
@@ -56,14 +60,19 @@ def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = Tr
     if verdict["plausible"]:
         return first, None
     report: dict = {"failed": verdict["failed"], "tried": [], "kept": None}
-    original = predictor.forest
+    original, first_gate = predictor.forest, list(predictor.gate_weights)
     try:
         for i, (name, change, applies) in enumerate(LADDER):
             if not applies(original):
                 continue
             predictor.forest = change(original)
             predictor.tally = tally = Tally(names)
-            out = label(f"_fallback{i + 1}")
+            predictor.gate_weights.clear()  # the report's gate figures are those of the labels kept
+            try:
+                out = label(f"_fallback{i + 1}")
+            except InputError as exc:  # e.g. a network whose output is not finite on this rung: the next one
+                report["tried"].append({"labels": name, "plausible": False, "failed": [str(exc)]})
+                continue
             v = judge(tally)
             report["tried"].append({"labels": name, "plausible": v["plausible"], "failed": v["failed"]})
             if v["plausible"]:
@@ -72,6 +81,7 @@ def label_with_fallback(predictor, label: Callable[[str], T], enabled: bool = Tr
     finally:
         predictor.forest = original
         predictor.tally = None
+    predictor.gate_weights[:] = first_gate
     return first, report
 
 
@@ -79,5 +89,5 @@ def warning_of(report: dict | None) -> str | None:
     """One line for stderr when the ladder kept other labels than the first."""
     if not report or report["kept"] is None:
         return None
-    return (f"labelled again with {report['kept']}, which the collapse guard passes; the first labels were "
-            f"implausible ({report['failed'][0]}; --no-fallback keeps them)")
+    return (f"labelled again with {report['kept']} (the collapse guard failed the first labels: "
+            f"{report['failed'][0]}); --no-fallback keeps the first labels")
