@@ -134,3 +134,24 @@ def test_the_ladder_runs_only_what_would_change_the_labels(broken):
     assert [s for s, _, _ in seen] == ["", "_fallback2"] and seen[1][2] == 1.0
     assert kept == "" and report["kept"] is None and [t["labels"] for t in report["tried"]] == ["the forest alone"]
     assert p.tally is None and p.forest.weight == forest.weight  # the predictor is left as it was
+    # a rung whose pass fails on the input (a network output that is not finite) counts as failed: the next is run
+    from fgcloud.errors import InputError
+
+    p.forest, seen[:] = forest, []
+
+    def raising(suffix):
+        seen.append(suffix)
+        if suffix == "_fallback1":
+            raise InputError("the network's output is not finite")
+        if suffix == "":
+            p.tally.add(np.full(100, 2), np.r_[np.zeros(50), np.full(50, 5.0)], np.ones(100, bool))
+        else:  # the forest alone: ground on the terrain, building above
+            p.tally.add(np.r_[np.zeros(50, int), np.full(50, 2)], np.r_[np.zeros(50), np.full(50, 5.0)],
+                        np.ones(100, bool))
+        return suffix
+
+    kept, report = label_with_fallback(p, raising)
+    assert seen == ["", "_fallback1", "_fallback2"] and kept == "_fallback2" and report["kept"] == "the forest alone"
+    assert report["tried"][0] == {"labels": "the network without intensity", "plausible": False,
+                                  "failed": ["the network's output is not finite"]}
+    assert p.forest is forest and p.tally is None
