@@ -155,3 +155,20 @@ def test_the_ladder_runs_only_what_would_change_the_labels(broken):
     assert report["tried"][0] == {"labels": "the network without intensity", "plausible": False,
                                   "failed": ["the network's output is not finite"]}
     assert p.forest is forest and p.tally is None
+
+
+@pytest.mark.slow  # two exports and four segment runs: ~2 min
+def test_the_onnx_backend_falls_back_as_torch_does(tmp_path, broken):
+    """An exported checkpoint (``--weights x.onnx``) goes down the same ladder: the intensity-misreading network is
+    relabelled without intensity, the building-everywhere one by its forest alone, with the labels torch writes."""
+    pytest.importorskip("onnxruntime", reason="onnxruntime is the [onnx] extra")
+    for name, rung in (("intensity", "the network without intensity"), ("building", "the forest alone")):
+        onnx_file = tmp_path / f"{name}.onnx"
+        res = runner.invoke(app, ["export", "--weights", str(broken[name]), "-o", str(onnx_file)])
+        assert res.exit_code == 0, res.output
+        on_onnx, rep, err = segment(tmp_path, f"{name}_onnx", onnx_file)
+        assert rep["fallback"]["kept"] == rung and rep["plausibility"]["plausible"], rep["fallback"]
+        assert f"labelled again with {rung}" in err
+        on_torch, _, _ = segment(tmp_path, f"{name}_torch", broken[name])
+        agree = (on_onnx.classification == on_torch.classification).mean()
+        assert agree == 1.0 if name == "building" else agree > 0.999, agree  # the forest alone runs no network
