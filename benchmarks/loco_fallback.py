@@ -4,7 +4,8 @@
 For each fold of ``--loco`` (the fold's network, and E′32's forest fitted on the fold's training files, as
 ``loco_forest.py --trees 32 --channel-dropout`` fits it), every held-out file is labelled by E′32; when
 ``inference.plausibility.judge`` finds the labels implausible, again with the network reading no intensity, then
-by the forest alone, keeping the first plausible labels (else E′32's). Scores as ``loco_forest.py``.
+by the forest alone, keeping the first plausible labels (else E′32's). Scores as ``loco_forest.py``. ``P`` is the
+ladder of session 23; ``P3`` adds the third rung of "L3" (the forest alone reading no intensity, ``F_noint``).
 
     nice -n 5 python benchmarks/loco_fallback.py --loco benchmarks/results/loco_s21.json \\
         --json benchmarks/results/loco_fallback_s23.json
@@ -38,8 +39,8 @@ from fgcloud.training.trainer import load_config  # noqa: E402
 
 
 def labelled_both_ways(with_int: BothPredictor, without: BothPredictor, row: dict, names, folder: Path):
-    """Per point: E′32's network and forest probabilities, the network's without intensity, the truth, the
-    height above the DTM and whether it is a last return (the guard's evidence)."""
+    """Per point: E′32's network and forest probabilities, the network's and the forest's without intensity, the
+    truth, the height above the DTM and whether it is a last return (the guard's evidence)."""
     from fgcloud.tiling.tiled import TiledCloud
     from fgcloud.workdir import WorkFolder
 
@@ -50,11 +51,11 @@ def labelled_both_ways(with_int: BothPredictor, without: BothPredictor, row: dic
         with_int.attach(tiled)
         without.attach(tiled)
         both = np.zeros((tiled.n_points, 2 * n), np.float32)
-        net_noint = np.zeros((tiled.n_points, n), np.float32)
+        noint = np.zeros((tiled.n_points, 2 * n), np.float32)
         for index, probs in predict_tiles(with_int, tiled.tiles):
             both[index] = probs
         for index, probs in predict_tiles(without, tiled.tiles):
-            net_noint[index] = probs[:, :n]
+            noint[index] = probs
         hag = np.zeros(tiled.n_points, np.float32)
         last = np.zeros(tiled.n_points, bool)
         for tile in tiled.tiles:
@@ -62,7 +63,7 @@ def labelled_both_ways(with_int: BothPredictor, without: BothPredictor, row: dic
             hag[core["index"]] = with_int.dtm.height(core["x"], core["y"], core["z"])
             last[core["index"]] = last_return(core)
         truth = np.concatenate([cmap.to_model(np.asarray(r.classification)) for _, r in tiled.stores[0].chunks(1 << 20)])
-    return both, net_noint, truth, hag, last, two_class
+    return both, noint, truth, hag, last, two_class
 
 
 def plausible(pred, hag, last, names) -> bool:
@@ -99,39 +100,45 @@ def main() -> None:
                                 channel_dropout=dropout).first_trees(32)
             with_int = BothPredictor(model, class_map, "cpu", ground=dict(ground or {}), forest=forest)
             without = BothPredictor(model, class_map, "cpu", ground=dict(ground or {}),
-                                    forest=dataclasses.replace(forest, network_without=("intensity",)))
+                                    forest=dataclasses.replace(forest, network_without=("intensity",),
+                                                           forest_without=("intensity",)))
             names = class_map.names
             n = len(names)
             files = []
             for f, table_rf in zip(loco[c]["network"]["files"], loco[c]["forest"]["files"], strict=True):
-                both, net_noint, truth, hag, last, two = labelled_both_ways(with_int, without, rows[f["file"]], names,
+                both, noint, truth, hag, last, two = labelled_both_ways(with_int, without, rows[f["file"]], names,
                                                                             Path(tmp))
                 w = forest.weight
                 labels = {"E": ((1 - w) * both[:, :n] + w * both[:, n:]).argmax(1),
-                          "E_noint": ((1 - w) * net_noint + w * both[:, n:]).argmax(1),
-                          "F": both[:, n:].argmax(1)}
+                          "E_noint": ((1 - w) * noint[:, :n] + w * both[:, n:]).argmax(1),
+                          "F": both[:, n:].argmax(1), "F_noint": noint[:, n:].argmax(1)}
                 verdicts = {k: plausible(v, hag, last, names) for k, v in labels.items()}
                 kept = "E" if verdicts["E"] else next((k for k in ("E_noint", "F") if verdicts[k]), "E")
-                s = {"file": f["file"], "kept": kept, "plausible": verdicts, "table_forest": table_rf["miou"]}
+                kept3 = "E" if verdicts["E"] else next((k for k in ("E_noint", "F", "F_noint") if verdicts[k]), "E")
+                s = {"file": f["file"], "kept": kept, "kept3": kept3, "plausible": verdicts,
+                     "table_forest": table_rf["miou"]}
                 for k, v in labels.items():
                     s[k] = file_scores(confusion(truth, v, n), names, two)["miou"]
-                s["P"] = s[kept]
+                s["P"], s["P3"] = s[kept], s[kept3]
                 files.append(s)
-                print(f"  {c} {Path(f['file']).name:50s} E {s['E']:.3f}  P {s['P']:.3f} (kept {kept}; plausible "
+                print(f"  {c} {Path(f['file']).name:50s} E {s['E']:.3f}  P {s['P']:.3f} (kept {kept})  P3 {s['P3']:.3f}"
+                      f" (kept {kept3}; plausible "
                       + ", ".join(f"{k} {'y' if v else 'n'}" for k, v in verdicts.items())
-                      + f")  E_noint {s['E_noint']:.3f}  F {s['F']:.3f}  forest(table) {s['table_forest']:.3f}",
+                      + f")  E_noint {s['E_noint']:.3f}  F {s['F']:.3f}  F_noint {s['F_noint']:.3f}"
+                      f"  forest(table) {s['table_forest']:.3f}",
                       flush=True)
             fold = {"files": files, "fired": sum(not f["plausible"]["E"] for f in files)}
-            for k in ("E", "P", "E_noint", "F", "table_forest"):
+            for k in ("E", "P", "P3", "E_noint", "F", "F_noint", "table_forest"):
                 fold[k] = float(np.mean([f[k] for f in files]))
             results[c] = fold
-            print(f"fold {c}: " + ", ".join(f"{k} {fold[k]:.3f}" for k in ("E", "P", "E_noint", "F", "table_forest"))
+            print(f"fold {c}: " + ", ".join(f"{k} {fold[k]:.3f}" for k in ("E", "P", "P3", "E_noint", "F", "F_noint",
+                                                                          "table_forest"))
                   + f"; the guard fired on {fold['fired']} of {len(files)} files", flush=True)
             if args.json:
                 args.json.write_text(json.dumps(results, indent=1))
     done = [c for c in FOLDS if c in results]
     results["_summary"] = {k: {"worst": min(results[c][k] for c in done), "mean": float(np.mean([results[c][k] for c in done]))}
-                           for k in ("E", "P", "table_forest")}
+                           for k in ("E", "P", "P3", "table_forest")}
     results["_summary"]["command"] = " ".join(sys.argv)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

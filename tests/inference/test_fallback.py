@@ -1,9 +1,12 @@
 """The collapse guard's fallback (``inference.fallback``): a file whose labels fail the guard is labelled again,
-the network without intensity first, then the forest alone, and the first labels the guard passes are written.
+the network without intensity first, then the forest alone, then the forest alone reading no intensity, and the
+first labels the guard passes are written.
 
 The broken networks are the shipped default's, changed: its stem's intensity weights x50 (a network that
 misreads a sensor's intensity: what the FR fold's network did on IGN's dense tiles, docs/model-selection.md,
-"France's second cause"), or every head's building bias +30 (a network that writes building everywhere)."""
+"France's second cause"), or every head's building bias +30 (a network that writes building everywhere); and
+the broken forest is the default's with a new root on each tree that sends every point with an intensity to a
+building leaf (a forest that misreads a sensor's intensity: D1's fold on the same tiles, "L3")."""
 
 from __future__ import annotations
 
@@ -43,7 +46,48 @@ def broken(tmp_path_factory):
         state["forest"]["network_without"] = ["intensity"]
 
     out["intensity_noint"] = mutated_checkpoint(src, d / "intensity_noint.pt", without_intensity)
+
+    def both_misread(state) -> None:  # building everywhere, and a forest that calls anything with an intensity roof
+        building_everywhere(state)
+        intensity_sighted_forest(state["forest"], state["forest"]["classes"].index("building"))
+
+    def last_rung(state) -> None:  # what the ladder's third rung runs, as a checkpoint
+        both_misread(state)
+        state["forest"].update(weight=1.0, forest_without=["intensity"])
+
+    out["both"] = mutated_checkpoint(src, d / "both.pt", both_misread)
+    out["both_last_rung"] = mutated_checkpoint(src, d / "both_last_rung.pt", last_rung)
     return out
+
+
+def intensity_sighted_forest(table: dict, building: int) -> None:
+    """Each tree of the checkpoint's forest ``table`` gets a new root: intensity > 0 goes to a building leaf, the
+    rest to the tree as it was (nodes stay in depth-first order, a split's left child next)."""
+    import torch
+
+    from fgcloud.models.inputs import INTENSITY_COLUMN
+
+    feature, threshold, right = (table[k].numpy() for k in ("feature", "threshold", "right"))
+    roots, leaves = table["roots"].numpy(), table["leaf_value"].numpy()
+    row = len(leaves)  # the building leaf's row
+    ends = np.append(roots[1:], len(feature))
+    out_f, out_t, out_r, out_roots = [], [], [], []
+    at = 0
+    for s, e in zip(roots, ends, strict=True):
+        shift = at + 1 - s
+        r = right[s:e].astype(np.int64)
+        r = np.where(feature[s:e] >= 0, r + shift, r)  # a split's right child moves with the tree; a leaf's row stays
+        out_roots.append(at)
+        out_f += [np.int8([INTENSITY_COLUMN]), feature[s:e], np.int8([-1])]
+        out_t += [np.float32([0.0]), threshold[s:e], np.float32([0.0])]
+        out_r += [np.int64([at + 1 + (e - s)]), r, np.int64([row])]
+        at += e - s + 2
+    value = np.zeros((1, leaves.shape[1]), np.uint8)
+    value[0, building] = 255
+    table.update(feature=torch.from_numpy(np.concatenate(out_f)), threshold=torch.from_numpy(np.concatenate(out_t)),
+                 right=torch.from_numpy(np.concatenate(out_r).astype(np.int32)),
+                 roots=torch.from_numpy(np.int64(out_roots)),
+                 leaf_value=torch.from_numpy(np.concatenate([leaves, value])))
 
 
 def segment(tmp_path, name, weights, *extra):
@@ -102,6 +146,27 @@ def test_the_forest_alone_when_the_network_fails_either_way(tmp_path, broken):
     assert scored["--fallback"]["miou"] > scored["--no-fallback"]["miou"] + 0.3
 
 
+def test_the_forest_alone_without_intensity_when_both_models_misread_it(tmp_path, broken):
+    from fgcloud.models.forest import forest_of
+    from fgcloud.models.weights import load_model
+
+    model, cmap, state = load_model(broken["both"])  # the broken forest is a valid one
+    assert forest_of(state, "w", tuple(cmap.names), model.cfg.feature_set).n_trees == 32
+    las, rep, err = segment(tmp_path, "both", broken["both"])
+    fb = rep["fallback"]
+    assert [t["labels"] for t in fb["tried"]] == ["the network without intensity", "the forest alone",
+                                                  "the forest alone reading no intensity"]
+    assert [t["plausible"] for t in fb["tried"]] == [False, False, True], fb
+    assert fb["kept"] == "the forest alone reading no intensity" and rep["plausibility"]["plausible"]
+    assert "labelled again with the forest alone reading no intensity" in err
+    # what is written is that rung's labels (a checkpoint whose forest reads no intensity, stored, round-trips)
+    same, rep1, _ = segment(tmp_path, "last", broken["both_last_rung"], "--no-fallback")
+    assert np.array_equal(las.classification, same.classification) and rep1["plausibility"]["plausible"]
+    # and they are the default forest's own labels without intensity, not the broken roots' building
+    truth = laspy.read(SAMPLE).classification
+    assert (las.classification == 6).mean() < 0.5 and (las.classification == truth).mean() > 0.7
+
+
 def test_plausible_labels_are_not_run_again(tmp_path):
     _, rep, err = segment(tmp_path, "default", "fgnet-v0-multi-rf")
     assert rep["fallback"] is None and rep["plausibility"]["plausible"] and "labelled again" not in err
@@ -131,8 +196,10 @@ def test_the_ladder_runs_only_what_would_change_the_labels(broken):
 
     p.forest = replace(forest, network_without=("intensity",))
     kept, report = label_with_fallback(p, label)
-    assert [s for s, _, _ in seen] == ["", "_fallback2"] and seen[1][2] == 1.0
-    assert kept == "" and report["kept"] is None and [t["labels"] for t in report["tried"]] == ["the forest alone"]
+    assert [s for s, _, _ in seen] == ["", "_fallback2", "_fallback3"] and seen[1][2] == seen[2][2] == 1.0
+    assert kept == "" and report["kept"] is None
+    assert [t["labels"] for t in report["tried"]] == ["the forest alone", "the forest alone reading no intensity"]
+    assert p.forest.forest_without == ()
     assert p.tally is None and p.forest.weight == forest.weight  # the predictor is left as it was
     # a rung whose pass fails on the input (a network output that is not finite) counts as failed: the next is run
     from fgcloud.errors import InputError

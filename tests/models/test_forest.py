@@ -435,11 +435,12 @@ def test_the_gate_report_is_off_where_the_gate_cannot_weigh(sample_features):
         assert pred.gate_report()["gate"] is on, weight
 
 
+@pytest.mark.parametrize("key", ["network_without", "forest_without"])
 @pytest.mark.parametrize("value", ["intensity", ["returns"], [1], {"intensity": 1}])
-def test_network_without_takes_only_a_list_of_known_channels(tiny_weights, sample_features, value):
+def test_network_without_takes_only_a_list_of_known_channels(tiny_weights, sample_features, key, value):
     table = small_forest(sample_features).to_state()
-    table["network_without"] = value
-    with pytest.raises(InputError, match="network_without"):
+    table[key] = value
+    with pytest.raises(InputError, match=key):
         Forest.from_state(table)
 
 
@@ -482,6 +483,15 @@ def test_network_without_intensity_hides_it_from_the_network_only(tiny_weights, 
                                atol=1e-6)
     np.testing.assert_allclose(run(dataclasses.replace(blind, weight=1.0)), run(forest_alone), atol=1e-6)
     assert not np.allclose(run(net_alone), run(net_alone, zero_intensity=True), atol=1e-3)  # intensity matters
+    # ``Forest.forest_without`` (the ladder's last rung): the forest reads the tile without intensity, the network
+    # as it is
+    deaf = dataclasses.replace(plain, forest_without=("intensity",))
+    assert Forest.from_state(deaf.to_state()).forest_without == ("intensity",)
+    assert "forest_without" not in plain.to_state()
+    np.testing.assert_allclose(run(dataclasses.replace(deaf, weight=1.0)), run(forest_alone, zero_intensity=True),
+                               atol=1e-6)
+    np.testing.assert_allclose(run(dataclasses.replace(deaf, weight=0.0)), run(net_alone), atol=1e-6)
+    assert not np.allclose(run(forest_alone), run(forest_alone, zero_intensity=True), atol=1e-3)
 
 
 def test_the_even_draw_is_the_shipped_forests_draw(sample_features):

@@ -63,8 +63,9 @@ def segment_cmd(
                                          "without it, a warning.")] = False,
     fallback: Annotated[bool, typer.Option("--fallback/--no-fallback", help="Labels the collapse guard finds "
                                            "implausible are made again, with the network reading no intensity, "
-                                           "then by the forest alone; the first the guard passes are kept, with a "
-                                           "warning (checkpoints with a forest: the default).")] = True,
+                                           "then by the forest alone, then by the forest reading no intensity; "
+                                           "the first the guard passes is kept, with a warning (checkpoints with "
+                                           "a forest: the default).")] = True,
 ) -> None:
     """Semantic segmentation with FG-Net, streamed in tiles; labels written back, every attribute kept.
 

@@ -8,7 +8,10 @@ again down a fixed ladder, and the first labels the guard passes are kept:
 1. the network reading no intensity, the forest as before (``Forest.network_without``): a sensor whose
    intensities are unlike any in training (IGN's dense tiles: vegetation as bright as ground; a network that
    never saw France called it roof, and read without intensity scored 0.82 where it scored 0.48);
-2. the forest alone (its weight 1: the network is not run).
+2. the forest alone (its weight 1: the network is not run);
+3. the forest alone reading no intensity (``Forest.forest_without``; docs/model-selection.md, "L3"): a network
+   that misreads a sensor's vegetation with or without intensity, beside a forest that reads the same bright
+   vegetation (both were trained with intensity dropped on some crops).
 
 When none passes, the first labels stay and the guard warns as before; a rung that fails with an input error
 (a network whose output is not finite) counts as failed. Only a file that fails pays for the extra passes. The
@@ -31,6 +34,8 @@ LADDER: tuple[tuple[str, Callable, Callable], ...] = (
     ("the network without intensity", lambda f: replace(f, network_without=("intensity",)),
      lambda f: "intensity" not in f.network_without),
     ("the forest alone", lambda f: replace(f, weight=1.0), lambda f: True),
+    ("the forest alone reading no intensity", lambda f: replace(f, weight=1.0, forest_without=("intensity",)),
+     lambda f: "intensity" not in f.forest_without),
 )
 
 

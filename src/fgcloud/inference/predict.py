@@ -119,7 +119,13 @@ class Predictor:
         self.timings["prepare"] += time.perf_counter() - t
         if self.forest is not None:  # here, in the preparing thread: beside the network's run of the tile before
             t = time.perf_counter()
-            prepared.forest_probs = self.forest.predict_proba(prepared.features[: len(core)])
+            features = prepared.features[: len(core)]
+            if "intensity" in self.forest.forest_without:  # the ladder's last rung (inference.fallback)
+                from fgcloud.models.inputs import INTENSITY_COLUMN
+
+                features = features.copy()
+                features[:, INTENSITY_COLUMN] = 0.0
+            prepared.forest_probs = self.forest.predict_proba(features)
             self.timings["forest"] = self.timings.get("forest", 0.0) + time.perf_counter() - t
             if "intensity" in self.forest.network_without:  # as training's intensity dropout gives it the tile
                 from fgcloud.models.inputs import INTENSITY_COLUMN

@@ -39,7 +39,8 @@ ARRAYS = (("feature", np.int8), ("threshold", np.float32), ("right", np.int32), 
 
 
 #: channels ``Forest.network_without`` may hide from the network (docs/model-selection.md, "The network without
-#: intensity"): each is a feature column the network's training drops on some crops
+#: intensity") and ``Forest.forest_without`` from the forest ("L3"): each is a feature column the network's
+#: training drops on some crops, and the forest's channel dropout with it
 NETWORK_WITHOUT = ("intensity",)
 
 
@@ -61,6 +62,8 @@ class Forest:
     gate: bool = False
     #: input channels the network beside it reads as absent (``NETWORK_WITHOUT``); the forest reads them all
     network_without: tuple[str, ...] = ()
+    #: input channels the forest itself reads as absent (the collapse guard's last rung: ``inference.fallback``)
+    forest_without: tuple[str, ...] = ()
 
     @property
     def n_trees(self) -> int:
@@ -116,8 +119,9 @@ class Forest:
                 "right": torch.from_numpy(self.right), "leaf_value": torch.from_numpy(self.leaf_value),
                 "roots": torch.from_numpy(self.roots), "classes": list(self.classes), "feature_set": self.feature_set,
                 "n_features": int(self.n_features), "weight": float(self.weight), "gate": bool(self.gate),
-                "meta": dict(self.meta or {}), **({"network_without": list(self.network_without)}
-                                                  if self.network_without else {})}
+                "meta": dict(self.meta or {}),
+                **({"network_without": list(self.network_without)} if self.network_without else {}),
+                **({"forest_without": list(self.forest_without)} if self.forest_without else {})}
 
     @classmethod
     def from_state(cls, table, source: str = "the weights file") -> Forest:
@@ -159,12 +163,15 @@ class Forest:
         meta = table.get("meta") or {}
         if not isinstance(meta, dict):
             raise bad(f"its meta is a {type(meta).__name__}, not a table")
-        without = table.get("network_without", [])
-        if not isinstance(without, (list, tuple)) or not set(map(str, without)) <= set(NETWORK_WITHOUT) \
-                or not all(isinstance(c, str) for c in without):
-            raise bad(f"network_without {without!r}: a list of {', '.join(NETWORK_WITHOUT)}")
+        withouts = []
+        for key in ("network_without", "forest_without"):
+            without = table.get(key, [])
+            if not isinstance(without, (list, tuple)) or not all(isinstance(c, str) for c in without) \
+                    or not set(without) <= set(NETWORK_WITHOUT):
+                raise bad(f"{key} {without!r}: a list of {', '.join(NETWORK_WITHOUT)}")
+            withouts.append(tuple(without))
         forest = cls(arrays["feature"], arrays["threshold"], arrays["right"], arrays["leaf_value"], arrays["roots"],
-                     classes, feature_set, n_features, weight, dict(meta), gate, tuple(without))
+                     classes, feature_set, n_features, weight, dict(meta), gate, *withouts)
         why = forest.problem()
         if why:
             raise bad(why)
