@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import laspy
@@ -79,3 +80,11 @@ def shipped_exports(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("export")
     return {fmt: Path(export_model(resolve_weights(None), fmt, str(folder / f"fgnet.{ext}"))["file"])
             for fmt, ext in (("onnx", "onnx"), ("torchscript", "ts"))}
+
+
+def pytest_configure(config) -> None:
+    """The commands these tests start must take a hangup as a terminal's (several send them SIGHUP): under
+    ``nohup pytest`` they would inherit an ignored SIGHUP and keep it, as ``nohup fgcloud`` does
+    (``fgcloud.signals.install_signal_handlers``)."""
+    if signal.getsignal(signal.SIGHUP) == signal.SIG_IGN:
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)

@@ -233,8 +233,11 @@ def native(fn):
 
 
 def install_signal_handlers() -> None:
-    """Route SIGINT, SIGTERM and SIGHUP through ``_handler`` (main thread only)."""
+    """Route SIGINT, SIGTERM and SIGHUP through ``_handler`` (main thread only). A SIGHUP that the process was
+    started ignoring stays ignored: ``nohup fgcloud ...`` must outlive the terminal it was started from."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if sig == signal.SIGHUP and signal.getsignal(sig) == signal.SIG_IGN:
+            continue
         signal.signal(sig, _handler)
 
 
