@@ -6,6 +6,10 @@ as long as it lives: the kernel drops the lock when the process dies, however it
 run can tell a stale folder (its lock is free) from a live one and remove it. It only removes
 folders of its own user whose name is exactly fgcloud's pattern and that hold that lock file: a
 folder a user happened to name ``fgcloud-results`` is never touched.
+
+A stop signal that comes while a folder is being made waits until the folder is known to the
+``WorkFolder`` that removes it (``signals.native_section``): raised inside ``mkdtemp`` (after its
+``mkdir``, before its return), it left the folder behind, found by a Ctrl-C sent as a run started.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 from fgcloud.errors import OptionError
+from fgcloud.signals import native_section
 
 PREFIX = "fgcloud-"
 LOCK = ".fgcloud-lock"
@@ -88,11 +93,17 @@ class WorkFolder:
 
     def __enter__(self) -> Path:
         reclaim_stale_workdirs(self.base)
-        self.path, self._fd = make_workdir(self.base)
+        try:
+            with native_section():  # a signal meanwhile is raised once self.path is set, and caught below
+                self.path, self._fd = make_workdir(self.base)
+        except BaseException:
+            self.__exit__()
+            raise
         return self.path
 
     def __exit__(self, *exc) -> None:
-        if self.path is not None:
-            shutil.rmtree(self.path, ignore_errors=True)
-        if self._fd is not None:
-            os.close(self._fd)
+        path, fd, self.path, self._fd = self.path, self._fd, None, None
+        if path is not None:
+            shutil.rmtree(path, ignore_errors=True)
+        if fd is not None:
+            os.close(fd)

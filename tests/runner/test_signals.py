@@ -178,3 +178,40 @@ def test_onnxruntime_leaves_nothing_in_the_temporary_folder(tmp_path):
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "3.0"
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def _signal_after(monkeypatch, target, name: str):
+    """``target.name`` that does its work and then takes a SIGTERM as the handler would (the CI run that found
+    this: Ctrl-C sent the instant the work folder existed, inside ``mkdtemp``, left it behind)."""
+    real = getattr(target, name)
+
+    def wrapped(*args, **kwargs):
+        out = real(*args, **kwargs)
+        signals._handler(signal.SIGTERM, None)
+        return out
+
+    monkeypatch.setattr(target, name, wrapped)
+
+
+def test_a_signal_while_the_work_folder_is_made_leaves_no_folder(clean_signals, monkeypatch, tmp_path):
+    import tempfile
+
+    from fgcloud.workdir import WorkFolder
+
+    _signal_after(monkeypatch, tempfile, "mkdtemp")
+    folder = WorkFolder(tmp_path)
+    with pytest.raises(signals.Interrupted):
+        with folder:
+            pytest.fail("the block ran after the signal")
+    assert list(tmp_path.iterdir()) == [] and folder.path is None
+
+
+def test_a_signal_between_a_runs_work_folder_and_its_outputs_leaves_no_folder(clean_signals, monkeypatch, tmp_path):
+    from fgcloud.runner.outputs import OutputSet, Run
+
+    _signal_after(monkeypatch, OutputSet, "__enter__")
+    run = Run([], [str(tmp_path / "o.las")], tmp_dir=str(tmp_path))
+    with pytest.raises(signals.Interrupted):
+        with run:
+            pytest.fail("the block ran after the signal")
+    assert list(tmp_path.iterdir()) == []

@@ -99,13 +99,17 @@ class CopcSink:
         self._vlrs = [v for v in extra_bytes_vlrs(out.layout, out.added) if not v.is_laszip]
         self._crs_vlrs = _wkt_vlrs(self._vlrs, header)
         self._folder = WorkFolder(tmp_dir)
-        work = self._folder.__enter__()
+        try:
+            work = self._folder.__enter__()
+            self._spool_path = work / "copc_spool.bin"
+            self._spool = open(self._spool_path, "wb")
+        except BaseException:  # no close() will come for a writer that was never made
+            self._folder.__exit__()
+            raise
         self._dest = dest
         self._header = header
         self._evlrs = list(out.layout.evlrs)
         self._work = work
-        self._spool_path = work / "copc_spool.bin"
-        self._spool = open(self._spool_path, "wb")
         self._count = 0
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)

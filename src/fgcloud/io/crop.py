@@ -227,9 +227,9 @@ def crop_cloud(cloud, crop: Crop, tmp_dir: str | None = None):
         raise OptionError(f"--polygon {crop.polygon_file}: its 'crs' member says EPSG:{crop.polygon_epsg}, {cloud.name} "
                           f"is in EPSG:{file_epsg}: reproject the polygon to the file's CRS")
     folder = WorkFolder(tmp_dir)
-    path = folder.__enter__() / "crop.las"
     kept = 0
     try:
+        path = folder.__enter__() / "crop.las"
         head = output_header(cloud, [], "")
         with open(path, "w+b") as dest:
             sink = LasSink(dest, head.layout, head.point_format, head.added, compress=False, keep_laszip=True)

@@ -215,8 +215,8 @@ def _stdin_to_temp(tmp_dir: str | None = None):
 
         head = check_ply_header(head, sys.stdin.buffer, "<stdin>")
     folder = WorkFolder(tmp_dir)
-    path = folder.__enter__() / "stdin.las"
     try:
+        path = folder.__enter__() / "stdin.las"
         with open(path, "wb") as out:
             try:
                 out.write(head)

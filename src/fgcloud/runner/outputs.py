@@ -60,8 +60,12 @@ class Run:
             raise OptionError(f"--tmp-dir {self.tmp_dir}: no such folder")
 
     def __enter__(self) -> Run:
-        self.workdir = self._folder.__enter__()
-        self.outputs.__enter__()
+        try:
+            self.workdir = self._folder.__enter__()
+            self.outputs.__enter__()
+        except BaseException:  # a stop signal between the two: no __exit__ would remove the folder
+            self._folder.__exit__()
+            raise
         return self
 
     def finish(self, report: dict) -> None:
