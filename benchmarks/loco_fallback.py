@@ -6,6 +6,7 @@ For each fold of ``--loco`` (the fold's network, and E′32's forest fitted on t
 ``inference.plausibility.judge`` finds the labels implausible, again with the network reading no intensity, then
 by the forest alone, keeping the first plausible labels (else E′32's). Scores as ``loco_forest.py``. ``P`` is the
 ladder of session 23; ``P3`` adds the third rung of "L3" (the forest alone reading no intensity, ``F_noint``).
+``--weight W`` mixes E and E_noint with the forest's share W instead of the forest's own (candidate "W").
 
     nice -n 5 python benchmarks/loco_fallback.py --loco benchmarks/results/loco_s21.json \\
         --json benchmarks/results/loco_fallback_s23.json
@@ -80,6 +81,8 @@ def main() -> None:
     ap.add_argument("--folds", nargs="+", default=None, choices=FOLDS)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fgcloud-forest-features")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--weight", type=float, default=None,
+                    help="the forest's share in E and E_noint (default: the fitted forest's, 0.5); candidate W")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     loco = json.loads(args.loco.read_text())
@@ -108,7 +111,7 @@ def main() -> None:
             for f, table_rf in zip(loco[c]["network"]["files"], loco[c]["forest"]["files"], strict=True):
                 both, noint, truth, hag, last, two = labelled_both_ways(with_int, without, rows[f["file"]], names,
                                                                             Path(tmp))
-                w = forest.weight
+                w = forest.weight if args.weight is None else args.weight
                 labels = {"E": ((1 - w) * both[:, :n] + w * both[:, n:]).argmax(1),
                           "E_noint": ((1 - w) * noint[:, :n] + w * both[:, n:]).argmax(1),
                           "F": both[:, n:].argmax(1), "F_noint": noint[:, n:].argmax(1)}
@@ -140,6 +143,7 @@ def main() -> None:
     results["_summary"] = {k: {"worst": min(results[c][k] for c in done), "mean": float(np.mean([results[c][k] for c in done]))}
                            for k in ("E", "P", "P3", "table_forest")}
     results["_summary"]["command"] = " ".join(sys.argv)
+    results["_summary"]["weight"] = args.weight
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     print(json.dumps(results["_summary"], indent=1))
