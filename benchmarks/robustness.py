@@ -65,7 +65,7 @@ def write(args, cells: list[dict], started: float, table: list[str] | None = Non
     config = args.config.resolve()
     doc = {"command": " ".join(sys.argv), "config": str(config.relative_to(REPO) if config.is_relative_to(REPO)
                                                         else config),
-           "seed": args.seed, "seconds": round(time.perf_counter() - started),
+           "seed": args.seed, "bridges": args.bridges, "seconds": round(time.perf_counter() - started),
            "criteria": "no class > 95% where the truth has < 70%; perturbed mIoU >= 0.5 x clean",
            "summary": table, "cells": cells}
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -81,6 +81,7 @@ def main() -> None:
     ap.add_argument("--perturbations", nargs="+", default=list(PERTURBATIONS), choices=list(PERTURBATIONS))
     ap.add_argument("--only", nargs="+", help="validation files whose name contains one of these")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bridges", action="store_true", help="the deck rule on, as segment --bridges (rule B)")
     ap.add_argument("--json", type=Path, default=REPO / "benchmarks" / "results" / "robustness.json")
     args = ap.parse_args()
     cfg = load_config(args.config)
@@ -98,7 +99,8 @@ def main() -> None:
         for perturbation in [None, *args.perturbations]:
             for m in args.models:
                 t0 = time.perf_counter()
-                cell = score_cell(loaded[m], las, source, perturbation, seed=args.seed, clean_miou=clean.get(m))
+                cell = score_cell(loaded[m], las, source, perturbation, seed=args.seed, clean_miou=clean.get(m),
+                                  bridges=args.bridges)
                 clean.setdefault(m, cell["miou"])
                 cell = {"model": m, "file": path.name, "source": source, **cell,
                         "seconds": round(time.perf_counter() - t0, 1)}

@@ -58,9 +58,11 @@ def write_scored(p: Perturbed, path: Path, class_map, source: str) -> Path:
 
 
 def score_cell(loaded, las, source: str, perturbation: str | None, *, seed: int = 0,
-               clean_miou: float | None = None, criteria: Criteria = Criteria(), device: str = "cpu") -> dict:
+               clean_miou: float | None = None, criteria: Criteria = Criteria(), device: str = "cpu",
+               bridges: bool = False) -> dict:
     """One cell: ``loaded`` (``load_model``'s (model, class_map, state)) on ``las`` (a laspy.LasData) as
-    ``perturbation`` records it (None: clean), with the file's ``source`` class codes."""
+    ``perturbation`` records it (None: clean), with the file's ``source`` class codes; ``bridges``: with the
+    deck rule, as ``segment --bridges``."""
     from fgcloud.evaluation.metrics import evaluate_clouds
     from fgcloud.io import open_cloud
     from fgcloud.models.forest import forest_of
@@ -75,7 +77,8 @@ def score_cell(loaded, las, source: str, perturbation: str | None, *, seed: int 
         else:
             write_scored(p, path, cmap, source)
         res = evaluate_clouds(model, cmap, [open_cloud(path)], sources=[source],
-                              ground=(state.get("inputs") or {}).get("ground"), device=device, forest=forest)
+                              ground=(state.get("inputs") or {}).get("ground"), device=device, forest=forest,
+                              bridges=bridges)
     f = res["files"][0]
     cell = {"perturbation": perturbation or "clean", "miou": f["miou"], **shares(f), "points": f["points"],
             "per_class_iou": {k: v["iou"] for k, v in f["per_class"].items() if v["iou"] is not None}}
