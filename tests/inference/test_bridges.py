@@ -87,6 +87,17 @@ def test_each_condition_of_the_rule_is_needed():
     assert run(*hillside_house(), rule=DeckRule(span_rise=-10.0)).any()  # both ends on the uphill wall
 
 
+def test_a_deck_the_edge_of_what_is_seen_cuts_is_not_judged():
+    """B2: a component within one cell of the edge of what the rule sees is left alone, whatever it looks like:
+    beyond the edge lie walls or ground the data does not show (the roof that the western edge of
+    ahn3_cropped_2 cut, taken for a deck with single returns). A deck one cell further in is found."""
+    x, y, z, hag, pred, deck = scene()
+    cut = (0.0, 100.0, 15.5, 40.0)  # the data's edge half a metre from the deck's southern points
+    assert not deck_mask(x, y, z, hag, pred, BUILDING, GROUND, 1.0, seen=cut).any()
+    clear = (0.0, 100.0, 14.9, 40.0)  # 1.1 m from the deck's first points: more than a cell away
+    np.testing.assert_array_equal(deck_mask(x, y, z, hag, pred, BUILDING, GROUND, 1.0, seen=clear), deck)
+
+
 def test_a_short_deck_is_not():
     x, y, z, hag, pred, deck = scene()
     keep = ~deck | (x < 44)  # a 6 m stub: both ends would lie within min_span
@@ -107,17 +118,19 @@ def _segment(src, out, *extra):
 
 
 def test_the_dutch_harbour_structures_are_found(tmp_path):
-    """Laserchicken's AHN3 at Den Oever: 32,151 class-26 points (civil structures: quays, a lock). With
-    --bridges, 5,932 of them become 17, and no other point does (benchmarks/results/bridges_v2.json)."""
+    """Laserchicken's AHN3 at Den Oever: 32,151 class-26 points (civil structures: quays, a lock). By default
+    (the rule is on with the default weights, since session 26), 5,752 of them become 17, and no other point does
+    (benchmarks/results/bridges_edrop_s22.json); --no-bridges leaves every label as the model wrote it."""
     src = shared("als/nl/laserchicken/AHN3.laz")
     truth = np.asarray(laspy.read(src).classification)
-    las, rep = _segment(src, tmp_path / "b.laz", "--bridges")
+    las, rep = _segment(src, tmp_path / "b.laz")
     made = np.asarray(las.classification) == 17
     assert made.sum() > 5000 and (truth[made] == 26).all()
     stage = rep["stages"][0] if "stages" in rep else rep
     assert stage["bridges"]["points"] == int(made.sum())
-    plain, rep = _segment(src, tmp_path / "p.laz")
+    plain, rep = _segment(src, tmp_path / "p.laz", "--no-bridges")
     assert not (np.asarray(plain.classification) == 17).any()
+    assert (rep["stages"][0] if "stages" in rep else rep)["bridges"] is None
     off = np.asarray(plain.classification)
     np.testing.assert_array_equal(np.asarray(las.classification)[~made], off[~made])  # nothing else moved
 
@@ -126,7 +139,7 @@ def test_a_town_tile_keeps_its_buildings(tmp_path):
     """An IGN tile with 14,908 building points and no bridge: --bridges changes no label."""
     src = shared("als/ign/tiles_770500_6277500/test_data_77055_627760_LA93_IGN69.laz")
     a, _ = _segment(src, tmp_path / "b.laz", "--bridges")
-    b, _ = _segment(src, tmp_path / "p.laz")
+    b, _ = _segment(src, tmp_path / "p.laz", "--no-bridges")
     np.testing.assert_array_equal(np.asarray(a.classification), np.asarray(b.classification))
 
 
@@ -136,6 +149,43 @@ def test_too_sparse_a_cloud_is_left_alone(tmp_path):
     las, rep = _segment(src, tmp_path / "b.laz", "--bridges")
     stage = rep["stages"][0] if "stages" in rep else rep
     assert stage["bridges"]["ran"] is False and not (np.asarray(las.classification) == 17).any()
+
+
+def test_the_rule_is_on_by_default_with_the_default_weights_only(tmp_path):
+    """Rule B2 (docs/model-selection.md): measured with the default's building labels, it runs by default with
+    them (the checkpoint or its ONNX export, by name or by path) and stays opt-in with any other weights."""
+    import shutil
+
+    from fgcloud.inference.segment import SegmentRun, bridges_on
+    from fgcloud.models.pretrained import DEFAULT, PRETRAINED, is_default, resolve_weights
+
+    default = resolve_weights(None)
+    assert is_default(default) and is_default(resolve_weights(DEFAULT))
+    assert is_default(str(PRETRAINED[DEFAULT].path().with_suffix(".onnx")))
+    assert not any(is_default(resolve_weights(n)) for n in PRETRAINED if n != DEFAULT)
+    copy = tmp_path / "mine.pt"  # a copy is another checkpoint as far as anyone can tell: opt-in
+    shutil.copyfile(default, copy)
+    assert not is_default(copy) and not is_default(tmp_path / "missing.pt")
+    assert bridges_on(SegmentRun(), default) and not bridges_on(SegmentRun(bridges=False), default)
+    assert not bridges_on(SegmentRun(), resolve_weights("fgnet-v0-multi"))
+    assert bridges_on(SegmentRun(bridges=True), resolve_weights("fgnet-v0-multi"))
+
+
+def test_evaluate_scores_what_segment_writes(tmp_path):
+    """evaluate runs the deck rule when segment would: by default with the default weights, not with
+    --no-bridges, not with other weights unless asked (the shipped sample tile)."""
+    from tests.conftest import REPO
+
+    sample = str(next((REPO / "data").glob("*.laz")))
+
+    def rule(*extra):
+        res = runner.invoke(app, ["evaluate", sample, "--json", *extra])
+        assert res.exit_code == 0, res.output
+        return json.loads(res.stdout)["files"][0].get("bridges")
+
+    assert rule()["ran"] is True
+    assert rule("--no-bridges") is None
+    assert rule("-w", "fgnet-v0-multi") is None and rule("-w", "fgnet-v0-multi", "--bridges")["ran"] is True
 
 
 class _Terrain:
@@ -184,7 +234,7 @@ def test_the_rule_on_fixed_labels_does_not_depend_on_the_tiling(tmp_path):
     from fgcloud.tiling import TiledCloud
 
     src = shared("als/nl/laserchicken/AHN3.laz")
-    las, _ = _segment(src, tmp_path / "p.laz")
+    las, _ = _segment(src, tmp_path / "p.laz", "--no-bridges")
     lut = np.full(256, 255, np.uint8)
     lut[2], lut[[3, 4, 5]], lut[6], lut[9] = 0, 1, 2, 3
     names = ("ground", "vegetation", "building", "water", "bridge")

@@ -39,7 +39,9 @@ def evaluate_cmd(
     protocol: Annotated[Optional[ProtocolName], typer.Option(
         "--protocol", help="Score as a benchmark does (files from fgcloud convert; docs/datasets.md): its classes "
         "and metrics, e.g. semantickitti: mIoU over the 19 classes, 0 ignored.")] = None,
-    bridges: Annotated[bool, typer.Option("--bridges", help="Score with segment --bridges' deck rule applied.")] = False,
+    bridges: Annotated[Optional[bool], typer.Option("--bridges/--no-bridges", help="Score with segment's deck rule "
+                                                    "applied, or without it (default: as segment runs it, on with "
+                                                    "the default weights).")] = None,
     fallback: Annotated[bool, typer.Option("--fallback/--no-fallback", help="Score the labels segment writes: "
                                            "made again when the collapse guard finds them implausible (default), "
                                            "or the first labels.")] = True,
@@ -62,7 +64,7 @@ def evaluate_cmd(
     from fgcloud.inference.predict import resolve_device
     from fgcloud.io import open_clouds
     from fgcloud.limits import check as check_ranges
-    from fgcloud.models.pretrained import resolve_weights
+    from fgcloud.models.pretrained import is_default, resolve_weights
 
     check_ranges("evaluate", {"tile_points": tile_points, "forest_weight": forest_weight})
     crop = parse_crop(bounds, polygon)
@@ -86,8 +88,8 @@ def evaluate_cmd(
         if crop is not None:
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
-                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest, bridges=bridges,
-                              fallback=fallback)
+                              device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest,
+                              bridges=is_default(path) if bridges is None else bridges, fallback=fallback)
         if res["points"]:
             warn(clouds, "evaluate")
     res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,

@@ -39,9 +39,11 @@ def segment_cmd(
                                               "(the network has no noise class) and a producer's own codes 64-255; "
                                               "a list replaces the default; 'none' relabels every point.")] = "7,18,64-255",
     split_vegetation: Annotated[bool, typer.Option("--split-vegetation/--no-split-vegetation", help="Vegetation as 3/4/5 by height above predicted ground.")] = True,
-    bridges: Annotated[bool, typer.Option("--bridges", help="Bridge decks (17) among the points the model calls "
-                                          "building: level with the ground at both ends, 2 m above the terrain "
-                                          "between; 1+ pt/m2 (docs/model.md, 'Bridges').")] = False,
+    bridges: Annotated[Optional[bool], typer.Option("--bridges/--no-bridges", help="Bridge decks (17) among the "
+                                                    "points the model calls building: level with the ground at both "
+                                                    "ends, 2 m above the terrain between; 1+ pt/m2 (docs/model.md, "
+                                                    "'Bridges'). Default: on with the default weights, off with "
+                                                    "others.")] = None,
     halo: Annotated[float, typer.Option("--halo", help="Context margin around each tile, metres.")] = 10.0,
     workers: Annotated[Optional[int], typer.Option("--workers", hidden=True, help="Deprecated: CPU threads "
                                                    "preparing upcoming tiles (0: none; default 1).")] = None,

@@ -16,6 +16,10 @@ before they were scored: docs/model-selection.md, "Bridges by a deck rule"):
   median height above the DTM is at least 2 m, and 1.5 m above the lower end's (the DTM under an
   embankment road can lie metres below both ends: an end is where the deck meets predicted ground level).
 
+* **seen whole**: a component with a building point within one cell of the edge of what the rule sees (the
+  cloud's extent, a tile's context box) is not judged: beyond that edge lie walls or ground the data does not
+  show (session 26, "B2": a roof that a file's edge cut was taken for a deck).
+
 Not run below ``DeckRule.min_density`` (1 pt/m²): a deck must be several cells wide. The second form of the
 rule; the first (the higher end, any density) made bridges of Danish buildings at 0.016 pt/m² and found
 nothing on NRW (docs/model-selection.md).
@@ -69,11 +73,14 @@ def _lookup(table: np.ndarray, wanted: np.ndarray) -> np.ndarray:
 
 
 def deck_mask(x: np.ndarray, y: np.ndarray, z: np.ndarray, hag: np.ndarray, pred: np.ndarray,
-              building: int, ground: int, cell: float, rule: DeckRule = DeckRule()) -> np.ndarray:
+              building: int, ground: int, cell: float, rule: DeckRule = DeckRule(),
+              seen: tuple[float, float, float, float] | None = None) -> np.ndarray:
     """Which points are bridge deck.
 
     x, y, z : (n,) float64 metres; hag : (n,) height above the DTM, metres; pred : (n,) int class index
-    (-1: no prediction); building, ground : class indices. Returns (n,) bool: building points of a deck.
+    (-1: no prediction); building, ground : class indices; seen : (xmin, xmax, ymin, ymax) of what the points
+    show, in the same metres (None: unbounded): a component within one cell of it is not judged.
+    Returns (n,) bool: building points of a deck.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -119,7 +126,12 @@ def deck_mask(x: np.ndarray, y: np.ndarray, z: np.ndarray, hag: np.ndarray, pred
     deck = np.zeros(m, dtype=bool)
     sizes = np.bincount(comp)
     ends_per = np.bincount(comp[end], minlength=len(sizes))
-    for k in np.flatnonzero((sizes >= MIN_CELLS) & (ends_per >= 2)):
+    cut = np.zeros(len(sizes), dtype=bool)  # components that reach the edge of what is seen
+    if seen is not None:
+        xb, yb = x[is_b], y[is_b]
+        near = (xb - seen[0] < cell) | (seen[1] - xb < cell) | (yb - seen[2] < cell) | (seen[3] - yb < cell)
+        cut[comp[np.searchsorted(bkeys, key[is_b][near])]] = True
+    for k in np.flatnonzero((sizes >= MIN_CELLS) & (ends_per >= 2) & ~cut):
         cells = np.flatnonzero(comp == k)
         e = cells[end[cells]]
         ex, ey = bx[e] * cell, by[e] * cell
@@ -184,17 +196,21 @@ def mark_bridges(tiled, pred: np.ndarray, names: tuple[str, ...], dtm, rule: Dec
     if density < rule.min_density:
         return {"points": 0, "ran": False, "density": round(density, 3)}
     cell = rule.cell(density)
+    lo, hi = tiled.extent  # the cloud's own points' box (a catalog's neighbours are never in a context)
     found = []
     for tile in tiled.tiles:
         if not tile.n_core:
             continue
         pts = _context(tiled, tile, CONTEXT_M)
+        x0, x1, y0, y1 = tile.bounds  # the context's box: the core's ± CONTEXT_M (the outer tiles' are infinite)
+        seen = (max(lo[0], x0 - CONTEXT_M), min(hi[0], x1 + CONTEXT_M), max(lo[1], y0 - CONTEXT_M),
+                min(hi[1], y1 + CONTEXT_M))
         p = gather(pred, pts["index"]).astype(np.int64)
         if not (p[: tile.n_core] == building).any():
             continue
         hag = dtm.height(pts["x"], pts["y"], pts["z"]).astype(np.float64)
         deck = deck_mask(pts["x"].astype(np.float64), pts["y"].astype(np.float64), pts["z"].astype(np.float64),
-                         hag, p, building, ground, cell, rule)
+                         hag, p, building, ground, cell, rule, seen)
         found.append(pts["index"][: tile.n_core][deck[: tile.n_core]])
     index = np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
     scatter(index, (pred, np.full(len(index), bridge, dtype=pred.dtype)),

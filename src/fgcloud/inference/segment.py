@@ -91,8 +91,9 @@ class SegmentRun:
     dim_prefix: str = ""
     #: implausible labels (``inference.plausibility``) are an error (exit 3, nothing written), not a warning
     strict: bool = False
-    #: bridge decks among the points called building (``inference.bridges``)
-    bridges: bool = False
+    #: bridge decks among the points called building (``inference.bridges``); None: on with the shipped default's
+    #: weights only (``models.pretrained.is_default``), the weights it was measured with
+    bridges: bool | None = None
     #: labels the collapse guard finds implausible are made again down ``inference.fallback.LADDER``
     fallback: bool = True
 
@@ -218,6 +219,14 @@ def load_predictor(run: SegmentRun):
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {},
                           forest=forest)
     return predictor, weights, device, inputs.get("domain") or {}
+
+
+def bridges_on(run: SegmentRun, weights: str) -> bool:
+    """Whether the deck rule runs: as asked, else (``--bridges`` and ``--no-bridges`` both absent) with the shipped
+    default's weights only."""
+    from fgcloud.models.pretrained import is_default
+
+    return run.bridges if run.bridges is not None else is_default(weights)
 
 
 def added_dimensions(run: SegmentRun, names: tuple[str, ...]) -> list[AddedDimension]:
@@ -346,7 +355,7 @@ class SegmentStage(Stage):
             if self.rep.forest is not None and not predictor.forest_alone:
                 self.rep.forest.update(predictor.gate_report())
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
-        if run.bridges:
+        if bridges_on(run, self.weights):
             from fgcloud.inference.bridges import mark_bridges
 
             t = time.perf_counter()

@@ -44,6 +44,21 @@ PRETRAINED = {
 DEFAULT = "fgnet-v0-multi-rf"
 
 
+def is_default(path: str | Path) -> bool:
+    """Whether ``path`` is the shipped default's checkpoint or its shipped ONNX export (what turns the deck rule
+    on by default: docs/model-selection.md, "B")."""
+    import os
+
+    pt = PRETRAINED[DEFAULT].path()
+    for shipped in (pt, pt.with_suffix(".onnx")):
+        try:
+            if os.path.samefile(path, shipped):
+                return True
+        except OSError:
+            continue
+    return False
+
+
 def resolve_weights(name_or_path: str | None, option: str = "--weights") -> str:
     """A registered name (or None: the default) as its file in the installed package; else the path.
     ``option`` names the option the value came from, in errors."""

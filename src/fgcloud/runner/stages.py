@@ -82,7 +82,7 @@ def segment_config(p: dict):
                       workers=p["workers"], prefetch=p["prefetch"], batch_points=p["batch_points"],
                       compile=p["compile_"], force=p.get("force", False), tmp_dir=p.get("tmp_dir"),
                       dim_prefix=p["dim_prefix"], backend=_v(p.get("backend", "auto")), strict=p.get("strict", False),
-                      bridges=p.get("bridges", False), fallback=p.get("fallback", True))
+                      bridges=p.get("bridges"), fallback=p.get("fallback", True))
 
 
 def make_stage(name: str, p: dict):

@@ -92,6 +92,8 @@ class TiledCloud:
         mins = np.min([np.asarray(c.header.mins) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
         maxs = np.max([np.asarray(c.header.maxs) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
         self.origin = np.floor(mins)
+        #: the clouds' box from their headers, in block coordinates (metres from ``origin``): (lo, hi), each (x, y, z)
+        self.extent = (mins - self.origin, maxs - self.origin)
         self.grid = Grid.covering(mins - self.origin, maxs - self.origin)
         self.histogram = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
         self.intensity_histogram = np.zeros(1 << 16, dtype=np.int64)
