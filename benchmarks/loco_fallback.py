@@ -6,7 +6,8 @@ For each fold of ``--loco`` (the fold's network, and E′32's forest fitted on t
 ``inference.plausibility.judge`` finds the labels implausible, again with the network reading no intensity, then
 by the forest alone, keeping the first plausible labels (else E′32's). Scores as ``loco_forest.py``. ``P`` is the
 ladder of session 23; ``P3`` adds the third rung of "L3" (the forest alone reading no intensity, ``F_noint``).
-``--weight W`` mixes E and E_noint with the forest's share W instead of the forest's own (candidate "W").
+``P3R`` adds rule "R": a file under half the lowest density the fold's network trained on is labelled by the forest
+alone (``F``). ``--weight W`` mixes E and E_noint with the forest's share W instead of the forest's own (candidate "W").
 
     nice -n 5 python benchmarks/loco_fallback.py --loco benchmarks/results/loco_s21.json \\
         --json benchmarks/results/loco_fallback_s23.json
@@ -64,7 +65,8 @@ def labelled_both_ways(with_int: BothPredictor, without: BothPredictor, row: dic
             hag[core["index"]] = with_int.dtm.height(core["x"], core["y"], core["z"])
             last[core["index"]] = last_return(core)
         truth = np.concatenate([cmap.to_model(np.asarray(r.classification)) for _, r in tiled.stores[0].chunks(1 << 20)])
-    return both, noint, truth, hag, last, two_class
+        density = tiled.surface_density()
+    return both, noint, truth, hag, last, two_class, density
 
 
 def plausible(pred, hag, last, names) -> bool:
@@ -107,10 +109,11 @@ def main() -> None:
                                                            forest_without=("intensity",)))
             names = class_map.names
             n = len(names)
+            lowest = ((state.get("inputs") or {}).get("domain") or {}).get("density", [0.0])[0]
             files = []
             for f, table_rf in zip(loco[c]["network"]["files"], loco[c]["forest"]["files"], strict=True):
-                both, noint, truth, hag, last, two = labelled_both_ways(with_int, without, rows[f["file"]], names,
-                                                                            Path(tmp))
+                both, noint, truth, hag, last, two, density = labelled_both_ways(with_int, without, rows[f["file"]],
+                                                                                     names, Path(tmp))
                 w = forest.weight if args.weight is None else args.weight
                 labels = {"E": ((1 - w) * both[:, :n] + w * both[:, n:]).argmax(1),
                           "E_noint": ((1 - w) * noint[:, :n] + w * both[:, n:]).argmax(1),
@@ -123,6 +126,9 @@ def main() -> None:
                 for k, v in labels.items():
                     s[k] = file_scores(confusion(truth, v, n), names, two)["miou"]
                 s["P"], s["P3"] = s[kept], s[kept3]
+                # rule R: a file under half the lowest density the fold's network trained on goes to the forest alone
+                s["density"], s["sparse"] = density, bool(density < lowest / 2)
+                s["P3R"] = s["F"] if s["sparse"] else s["P3"]
                 files.append(s)
                 print(f"  {c} {Path(f['file']).name:50s} E {s['E']:.3f}  P {s['P']:.3f} (kept {kept})  P3 {s['P3']:.3f}"
                       f" (kept {kept3}; plausible "
@@ -131,17 +137,17 @@ def main() -> None:
                       f"  forest(table) {s['table_forest']:.3f}",
                       flush=True)
             fold = {"files": files, "fired": sum(not f["plausible"]["E"] for f in files)}
-            for k in ("E", "P", "P3", "E_noint", "F", "F_noint", "table_forest"):
+            for k in ("E", "P", "P3", "P3R", "E_noint", "F", "F_noint", "table_forest"):
                 fold[k] = float(np.mean([f[k] for f in files]))
             results[c] = fold
-            print(f"fold {c}: " + ", ".join(f"{k} {fold[k]:.3f}" for k in ("E", "P", "P3", "E_noint", "F", "F_noint",
-                                                                          "table_forest"))
+            print(f"fold {c}: " + ", ".join(f"{k} {fold[k]:.3f}" for k in ("E", "P", "P3", "P3R", "E_noint", "F",
+                                                                          "F_noint", "table_forest"))
                   + f"; the guard fired on {fold['fired']} of {len(files)} files", flush=True)
             if args.json:
                 args.json.write_text(json.dumps(results, indent=1))
     done = [c for c in FOLDS if c in results]
     results["_summary"] = {k: {"worst": min(results[c][k] for c in done), "mean": float(np.mean([results[c][k] for c in done]))}
-                           for k in ("E", "P", "P3", "table_forest")}
+                           for k in ("E", "P", "P3", "P3R", "table_forest")}
     results["_summary"]["command"] = " ".join(sys.argv)
     results["_summary"]["weight"] = args.weight
     if args.json:

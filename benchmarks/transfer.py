@@ -147,6 +147,7 @@ class Candidate:
         else:
             self.model, self.cmap, state = load_model(resolve_weights(name))
             self.ground = (state.get("inputs") or {}).get("ground")
+            self.domain = (state.get("inputs") or {}).get("domain")  # rule R, as segment runs it
             self.forest = forest_of(state, name, tuple(self.cmap.names), self.model.cfg.feature_set)
             self.trained = {str(Path(d["file"]).resolve()) for d in state["training_data"]}
             self.trained |= {str(Path(p).resolve()) for p in state.get("train_config", {}).get("train", [])}
@@ -157,7 +158,7 @@ class Candidate:
             pred = self.rf.predict(geometric_features(c.block, feature_set=self.fs, hag=c.hag))
             return confusion(c.labels, pred, len(self.cmap.names))
         res = evaluate_clouds(self.model, self.cmap, [open_cloud(str(path))], sources=[source], ground=self.ground,
-                              forest=self.forest)
+                              forest=self.forest, domain=self.domain, sparse_forest=True)
         return np.asarray(res["files"][0]["confusion"])
 
 

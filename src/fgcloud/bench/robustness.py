@@ -78,7 +78,7 @@ def score_cell(loaded, las, source: str, perturbation: str | None, *, seed: int 
             write_scored(p, path, cmap, source)
         res = evaluate_clouds(model, cmap, [open_cloud(path)], sources=[source],
                               ground=(state.get("inputs") or {}).get("ground"), device=device, forest=forest,
-                              bridges=bridges)
+                              bridges=bridges, domain=(state.get("inputs") or {}).get("domain"), sparse_forest=True)
     f = res["files"][0]
     cell = {"perturbation": perturbation or "clean", "miou": f["miou"], **shares(f), "points": f["points"],
             "per_class_iou": {k: v["iou"] for k, v in f["per_class"].items() if v["iou"] is not None}}

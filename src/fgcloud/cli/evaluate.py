@@ -26,8 +26,8 @@ def evaluate_cmd(
     files: Annotated[list[str], typer.Argument(metavar="FILE", help="Labelled LAS/LAZ/PLY files, folders or quoted globs.")],
     weights: Annotated[Optional[str], typer.Option("--weights", "-w", help=f"Checkpoint, an .onnx export or a shipped model's name (default: {DEFAULT_MODEL}).")] = None,
     forest_weight: Annotated[Optional[float], typer.Option("--forest-weight", help="The share of the checkpoint's "
-                             "forest in each point's probabilities, as segment's (0: the network alone; 1: the "
-                             "forest alone).")] = None,
+                             "forest in each point's probabilities, as segment's (default: as segment runs it; 0: "
+                             "the network alone; 1: the forest alone).")] = None,
     device: Annotated[Device, typer.Option("--device")] = Device.auto,
     as_json: Annotated[bool, typer.Option("--json", help="Print oa, miou, per_class, confusion as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the confusion matrix as a PNG.")] = None,
@@ -89,7 +89,8 @@ def evaluate_cmd(
             clouds = [c for c in clouds if c.point_count] or clouds[:1]  # files with no point inside score nothing
         res = evaluate_clouds(model, class_map, clouds, sources=[source] * len(clouds), tile_points=tile_points,
                               device=dev, ground=(state.get("inputs") or {}).get("ground"), forest=forest,
-                              bridges=is_default(path) if bridges is None else bridges, fallback=fallback)
+                              bridges=is_default(path) if bridges is None else bridges, fallback=fallback,
+                              domain=(state.get("inputs") or {}).get("domain"), sparse_forest=forest_weight is None)
         if res["points"]:
             warn(clouds, "evaluate")
     res["forest"] = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,

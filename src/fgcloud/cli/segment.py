@@ -34,7 +34,8 @@ def segment_cmd(
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Only overwrite where the model's confidence is at least this.")] = 0.0,
     forest_weight: Annotated[Optional[float], typer.Option("--forest-weight", help="The share of the checkpoint's "
                              "forest in each point's probabilities (default: the checkpoint's, 0.5 for the shipped "
-                             "default; 0: the network alone; 1: the forest alone, the network not run).")] = None,
+                             "default, and 1 on a cloud under half the lowest density the network was trained on; "
+                             "0: the network alone; 1: the forest alone, the network not run).")] = None,
     keep_classes: Annotated[str, typer.Option("--keep-classes", help="Leave points of these codes untouched: noise "
                                               "(the network has no noise class) and a producer's own codes 64-255; "
                                               "a list replaces the default; 'none' relabels every point.")] = "7,18,64-255",

@@ -56,11 +56,14 @@ class ScoreReport(StageReport):
     names: tuple[str, ...] = field(default_factory=tuple)
     bridges: dict | None = None  # the deck rule's figures (None: not asked for)
     fallback: dict | None = None  # what inference.fallback did when the first labels failed the guard
+    sparse: dict | None = None  # rule R: the forest alone labelled this sparse file (Predictor.sparse)
 
     def stage_dict(self) -> dict:
         out = {"file": self.file, "source": self.source, "density": self.density, **scores(self.cm, self.names)}
         if self.bridges is not None:
             out["bridges"] = self.bridges
+        if self.sparse is not None:
+            out["forest_alone"] = self.sparse
         if self.fallback is not None:
             out["fallback"] = self.fallback
         return out
@@ -94,9 +97,14 @@ class ScoreStage(Stage):
         return self.halo_m
 
     def setup(self, ctx: StageContext) -> None:
+        from fgcloud.inference.predict import sparse_warning
+
         self.predictor.attach(ctx.tiled)
         self.rep.file = ", ".join(c.name for c in ctx.tiled.clouds)
         self.rep.density = ctx.tiled.surface_density()
+        self.rep.sparse = self.predictor.sparse
+        if sparse_warning(self.predictor):  # as segment says it: the scores are of the forest's labels
+            ctx.tiled.clouds[0].warnings.append(sparse_warning(self.predictor))
 
     def run(self, ctx: StageContext) -> None:
         n = len(self.rep.names)
@@ -134,19 +142,23 @@ class ScoreStage(Stage):
 
 def evaluate_clouds(model, class_map: ClassMap, clouds, *, sources=None, ground: dict | None = None,
                     tile_points: int = 500_000, halo: float = 10.0, device: str = "cpu", workers: int = 1,
-                    forest=None, bridges: bool = False, fallback: bool = True) -> dict:
+                    forest=None, bridges: bool = False, fallback: bool = True, domain: dict | None = None,
+                    sparse_forest: bool = False) -> dict:
     """Scores of ``model`` on labelled ``clouds`` (each file on its own): pooled over all files, and
     per file (``files``: each file's scores over the classes it has).
 
     ``sources`` names each file's class codes (``fgcloud.classes.SOURCE_CODES``; default asprs);
     ``ground`` the model's SMRF parameters (feature sets with the height above the DTM); ``forest`` the
     checkpoint's forest (``models.forest``), averaged with the network as ``segment`` does; ``fallback``: labels
-    the collapse guard finds implausible are made again, as ``segment`` makes them. Each file is a run of
+    the collapse guard finds implausible are made again, as ``segment`` makes them; ``domain`` (the checkpoint's
+    ``inputs.domain``) with ``sparse_forest``: rule R, the forest alone on a cloud sparser than half the lowest
+    density the network trained on, as ``segment`` without ``--forest-weight``. Each file is a run of
     ``ScoreStage`` over the runner, with no point output.
     """
     n = len(class_map.names)
     cm = np.zeros((n, n), dtype=np.int64)
-    predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest)
+    predictor = Predictor(model, class_map, device, ground=dict(ground or {}), forest=forest, domain=dict(domain or {}),
+                          sparse_forest=sparse_forest)
     files = []
     for i, cloud in enumerate(clouds):
         stage = ScoreStage(predictor, sources[i] if sources else "asprs", halo=halo, workers=workers, bridges=bridges,

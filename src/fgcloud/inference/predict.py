@@ -64,12 +64,34 @@ class Predictor:
     #: when set (``inference.plausibility.Tally``), every tile's labels and evidence are counted as it runs, for
     #: the collapse guard's fallback (``inference.fallback``)
     tally: object | None = None
+    #: the checkpoint's training ranges (``inputs.domain``: density, intensity, returns), for ``sparse_forest``
+    domain: dict = field(default_factory=dict)
+    #: rule R (docs/model-selection.md): a cloud sparser than half the lowest density the network trained on is
+    #: labelled by the forest alone (segment and evaluate set it when --forest-weight is not given)
+    sparse_forest: bool = False
+    #: what ``attach`` found for rule R on the attached cloud: None, or {"density", "trained_from"} when the forest
+    #: alone labels it
+    sparse: dict | None = None
+
+    def __post_init__(self) -> None:
+        self.forest_as_given = self.forest  # rule R changes ``forest`` per cloud and starts from this each time
 
     def attach(self, tiled, progress=None) -> float:
-        """Take a decoded cloud's per-cloud inputs: its intensity scale, and its DTM when the model's
-        features use one. Returns the seconds the DTM took."""
+        """Take a decoded cloud's per-cloud inputs: its intensity scale, its DTM when the model's features use
+        one, and (``sparse_forest``) the forest alone for a cloud sparser than the network has seen. Returns
+        the seconds the DTM took."""
         self.intensity_scale = intensity_scale(histogram=tiled.intensity_histogram)  # of every decoded point
         self.source = ", ".join(c.name for c in tiled.clouds)
+        if self.sparse_forest:
+            self.forest, self.sparse = self.forest_as_given, None
+            lowest = (self.domain.get("density") or [0.0])[0]
+            if self.forest is not None and 0.0 < self.forest.weight < 1.0 and tiled.n_points:
+                density = tiled.surface_density()
+                if density < lowest / 2:  # the domain check's own bound: "outside the model's training data"
+                    from dataclasses import replace
+
+                    self.forest = replace(self.forest, weight=1.0)
+                    self.sparse = {"density": density, "trained_from": lowest}
         self.dtm = None
         if not self.needs_dtm:
             return 0.0
@@ -362,6 +384,15 @@ def _flush(predictor: Predictor, pending: list, on_tile: Callable[[Tile], None] 
         yield index, p
         if on_tile:
             on_tile(tile)
+
+
+def sparse_warning(predictor: Predictor) -> str | None:
+    """One line when rule R gave the attached cloud to the forest alone."""
+    if predictor.sparse is None:
+        return None
+    return (f"{predictor.source}: {predictor.sparse['density']:.2g} pt/m2, under half the lowest density the network "
+            f"was trained on ({predictor.sparse['trained_from']:.2g}): labelled by the forest alone; --forest-weight "
+            f"{predictor.forest_as_given.weight:g} mixes the network in")
 
 
 def domain_check(tiled, domain: dict) -> tuple[dict, list[str]]:

@@ -33,6 +33,7 @@ from fgcloud.inference.predict import (
     domain_check,
     predict_tiles,
     resolve_device,
+    sparse_warning,
 )
 from fgcloud.io import PointCloud
 from fgcloud.io.laswriter import AddedDimension
@@ -217,7 +218,7 @@ def load_predictor(run: SegmentRun):
     forest = with_weight(forest_of(state, weights, tuple(class_map.names), model.cfg.feature_set), run.forest_weight,
                          weights)
     predictor = Predictor(model, class_map, device, seed=run.seed, batch_points=batch, ground=inputs.get("ground") or {},
-                          forest=forest)
+                          forest=forest, domain=inputs.get("domain") or {}, sparse_forest=run.forest_weight is None)
     return predictor, weights, device, inputs.get("domain") or {}
 
 
@@ -278,11 +279,14 @@ class SegmentStage(Stage):
         self._own_dtm = None  # a stage runs once per file of a catalog: never another file's DTM
         self._check_codes(tiled.clouds, predictor.class_map)
         self.rep.device, self.rep.threads, self.rep.weights = predictor.device, torch.get_num_threads(), self.weights
-        forest = predictor.forest
-        self.rep.forest = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,
-                                                       "network_run": not predictor.forest_alone}
         self.rep.backend = predictor.backend
         self.timings["ground"] = predictor.attach(tiled, ctx.progress)
+        forest = predictor.forest  # after attach: rule R may give a sparse cloud to the forest alone
+        self.rep.forest = None if forest is None else {"trees": forest.n_trees, "weight": forest.weight,
+                                                       "network_run": not predictor.forest_alone,
+                                                       "sparse": predictor.sparse}
+        if sparse_warning(predictor):
+            tiled.clouds[0].warnings.append(sparse_warning(predictor))
         self.rep.domain, reasons = domain_check(tiled, self.domain)
         if reasons:
             names = ", ".join(c.name for c in tiled.clouds)
