@@ -135,6 +135,23 @@ def test_the_dutch_harbour_structures_are_found(tmp_path):
     np.testing.assert_array_equal(np.asarray(las.classification)[~made], off[~made])  # nothing else moved
 
 
+def test_a_header_that_lies_about_the_bounds_does_not_hide_the_decks(tmp_path):
+    """The edge the rule will not judge past is the points' own box: with the header's (a reviewer's finding), a
+    header whose max x falls inside the data made every deck beyond it an "edge" one, and 0 points were found."""
+    import shutil
+    import struct
+
+    src = shared("als/nl/laserchicken/AHN3.laz")
+    lying = tmp_path / "lying.laz"
+    shutil.copyfile(src, lying)
+    with open(lying, "r+b") as f:  # LAS header: max x at byte 179; the file's x runs 131,785-132,542 m, the
+        f.seek(179)                  # structures' 131,922-131,988
+        f.write(struct.pack("<d", 131_900.0))
+    las, rep = _segment(lying, tmp_path / "b.laz")
+    assert any("bounds do not match" in w for w in rep["warnings"])
+    assert rep["bridges"]["points"] > 5000
+
+
 def test_a_town_tile_keeps_its_buildings(tmp_path):
     """An IGN tile with 14,908 building points and no bridge: --bridges changes no label."""
     src = shared("als/ign/tiles_770500_6277500/test_data_77055_627760_LA93_IGN69.laz")
@@ -153,7 +170,7 @@ def test_too_sparse_a_cloud_is_left_alone(tmp_path):
 
 def test_the_rule_is_on_by_default_with_the_default_weights_only(tmp_path):
     """Rule B2 (docs/model-selection.md): measured with the default's building labels, it runs by default with
-    them (the checkpoint or its ONNX export, by name or by path) and stays opt-in with any other weights."""
+    them (the checkpoint or its ONNX export, by name, by path or as a copy) and stays opt-in with any other weights."""
     import shutil
 
     from fgcloud.inference.segment import SegmentRun, bridges_on
@@ -163,9 +180,14 @@ def test_the_rule_is_on_by_default_with_the_default_weights_only(tmp_path):
     assert is_default(default) and is_default(resolve_weights(DEFAULT))
     assert is_default(str(PRETRAINED[DEFAULT].path().with_suffix(".onnx")))
     assert not any(is_default(resolve_weights(n)) for n in PRETRAINED if n != DEFAULT)
-    copy = tmp_path / "mine.pt"  # a copy is another checkpoint as far as anyone can tell: opt-in
+    copy = tmp_path / "copy.pt"  # the same bytes: the same labels, the same rule
     shutil.copyfile(default, copy)
-    assert not is_default(copy) and not is_default(tmp_path / "missing.pt")
+    assert is_default(copy) and not is_default(tmp_path / "missing.pt")
+    changed = tmp_path / "changed.pt"  # one byte off: another checkpoint, opt-in
+    data = bytearray(copy.read_bytes())
+    data[-1] ^= 1
+    changed.write_bytes(bytes(data))
+    assert not is_default(changed)
     assert bridges_on(SegmentRun(), default) and not bridges_on(SegmentRun(bridges=False), default)
     assert not bridges_on(SegmentRun(), resolve_weights("fgnet-v0-multi"))
     assert bridges_on(SegmentRun(bridges=True), resolve_weights("fgnet-v0-multi"))

@@ -359,7 +359,7 @@ class SegmentStage(Stage):
             if self.rep.forest is not None and not predictor.forest_alone:
                 self.rep.forest.update(predictor.gate_report())
         self.rep.autocast_fallbacks = predictor.timings["autocast_fallbacks"]
-        if bridges_on(run, self.weights):
+        if bridges_on(run, self.weights or resolve_weights(run.weights)):  # "": a predictor given by the caller
             from fgcloud.inference.bridges import mark_bridges
 
             t = time.perf_counter()

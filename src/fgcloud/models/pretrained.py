@@ -44,15 +44,29 @@ PRETRAINED = {
 DEFAULT = "fgnet-v0-multi-rf"
 
 
-def is_default(path: str | Path) -> bool:
-    """Whether ``path`` is the shipped default's checkpoint or its shipped ONNX export (what turns the deck rule
-    on by default: docs/model-selection.md, "B")."""
-    import os
+def _sha256(path: str | Path) -> bytes:
+    import hashlib
 
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.digest()
+
+
+def is_default(path: str | Path) -> bool:
+    """Whether ``path`` holds the shipped default's checkpoint or its shipped ONNX export, byte for byte (what turns
+    the deck rule on by default: docs/model-selection.md, "B2"): the file itself, a link to it or a copy."""
+    try:
+        size = Path(path).stat().st_size
+    except OSError:
+        return False
     pt = PRETRAINED[DEFAULT].path()
     for shipped in (pt, pt.with_suffix(".onnx")):
         try:
-            if os.path.samefile(path, shipped):
+            if shipped.stat().st_size != size:
+                continue
+            if _sha256(path) == _sha256(shipped):
                 return True
         except OSError:
             continue

@@ -92,7 +92,8 @@ class TiledCloud:
         mins = np.min([np.asarray(c.header.mins) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
         maxs = np.max([np.asarray(c.header.maxs) * _f3(f) for c, f in zip(self.clouds, self.factors, strict=True)], axis=0)
         self.origin = np.floor(mins)
-        #: the clouds' box from their headers, in block coordinates (metres from ``origin``): (lo, hi), each (x, y, z)
+        #: the clouds' box in block coordinates (metres from ``origin``): (lo, hi), each (x, y, z); from the headers,
+        #: then x and y from the decoded points themselves (a header can lie: what the deck rule takes for the edge)
         self.extent = (mins - self.origin, maxs - self.origin)
         self.grid = Grid.covering(mins - self.origin, maxs - self.origin)
         self.histogram = np.zeros((self.grid.nx, self.grid.ny), dtype=np.int64)
@@ -244,6 +245,8 @@ class TiledCloud:
                 if out is not None:
                     out.close()
             self.stores.append(store)
+        if np.isfinite(lo).all():
+            self.extent = (np.r_[lo, self.extent[0][2]], np.r_[hi, self.extent[1][2]])
         self._replan_if_bounds_lie(lo, hi)
 
     def _replan_if_bounds_lie(self, lo: np.ndarray, hi: np.ndarray) -> None:
