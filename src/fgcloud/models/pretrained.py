@@ -44,19 +44,11 @@ PRETRAINED = {
 DEFAULT = "fgnet-v0-multi-rf"
 
 
-def _sha256(path: str | Path) -> bytes:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.digest()
-
-
 def is_default(path: str | Path) -> bool:
     """Whether ``path`` holds the shipped default's checkpoint or its shipped ONNX export, byte for byte (what turns
     the deck rule on by default: docs/model-selection.md, "B2"): the file itself, a link to it or a copy."""
+    from fgcloud.io.provenance import sha256_of
+
     try:
         size = Path(path).stat().st_size
     except OSError:
@@ -66,7 +58,7 @@ def is_default(path: str | Path) -> bool:
         try:
             if shipped.stat().st_size != size:
                 continue
-            if _sha256(path) == _sha256(shipped):
+            if sha256_of(path) == sha256_of(shipped):
                 return True
         except OSError:
             continue
