@@ -181,7 +181,7 @@ def test_forest_weight_overrides_the_checkpoints_share(tmp_path, tiny_weights, s
     assert np.array_equal(runs["w1"][0], runs["fw1"][0])
     assert "forest" not in runs["w0"][1]["timings_s"] and runs["w0"][1]["forest"] is None
     assert runs["w1"][1]["timings_s"]["network"] == 0.0
-    assert runs["w1"][1]["forest"] == {"trees": 6, "weight": 1.0, "network_run": False}
+    assert runs["w1"][1]["forest"] == {"trees": 6, "weight": 1.0, "network_run": False, "sparse": None}
     out = tmp_path / "refused.laz"
     res = runner.invoke(app, ["segment", str(SAMPLE), "-o", str(out), "--weights", str(tiny_weights),
                               "--forest-weight", "0.5"])
